@@ -1,0 +1,37 @@
+# ntp_lite — the two entry points are `make reproduce` and `make test`.
+# Each creates or refreshes .venv from environment/requirements.txt by itself.
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.ntp_lite-installed
+export PATH := $(abspath $(VENV))/bin:$(PATH)
+export MUJOCO_GL ?= egl
+
+.PHONY: venv reproduce test lint bench clean
+
+$(STAMP): environment/requirements.txt pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (set PYTHON=...)"; exit 1; }
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r environment/requirements.txt
+	$(PY) -m pip install --quiet --no-deps -e .
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+## main job: the `default` preset end to end (writes under runs/default)
+reproduce: $(STAMP)
+	$(PY) -m ntp_lite reproduce --preset default --out runs/default
+
+## whole test suite, notebooks included, in tiny mode, two workers
+test: $(STAMP)
+	NTP_LITE_TINY=1 $(PY) -m pytest -n 2 --dist loadfile --nbmake tests notebooks
+
+lint: $(STAMP)
+	$(PY) -m ruff check ntp_lite tests bench
+
+bench: $(STAMP)
+	$(PY) -m ntp_lite bench all
+
+clean:
+	rm -rf runs .pytest_cache

@@ -1,0 +1,50 @@
+"""ntp_lite: humanoid locomotion as next token prediction, as a runnable kit.
+
+Public names are imported lazily (``import ntp_lite`` stays cheap; MuJoCo, Pinocchio and torch load when used).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it
+_EXPORTS: dict[str, str] = {
+    "preset_name": "ntp_lite.config",
+    "for_preset": "ntp_lite.config",
+    "tiny_mode": "ntp_lite.config",
+    "ConfigError": "ntp_lite.config",
+    "RobotConfig": "ntp_lite.robot",
+    "build_spec": "ntp_lite.robot",
+    "build_model": "ntp_lite.robot",
+    "export_xml": "ntp_lite.robot",
+    "EnvConfig": "ntp_lite.sim",
+    "DigitEnv": "ntp_lite.sim",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'ntp_lite' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__
+
+
+def _register_envs() -> None:
+    try:
+        import gymnasium
+    except ImportError:  # gymnasium is a dependency; stay importable without it
+        return
+    if "ntp_lite/Digit-v0" not in gymnasium.registry:
+        gymnasium.register(id="ntp_lite/Digit-v0", entry_point="ntp_lite.sim:DigitEnv")
+
+
+_register_envs()

@@ -1,0 +1,5 @@
+import sys
+
+from ntp_lite.cli import main
+
+sys.exit(main())

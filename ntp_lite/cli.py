@@ -1,0 +1,68 @@
+"""``python -m ntp_lite STAGE``: one subcommand per pipeline stage (SPEC §6).
+
+Each stage lives in its own module, which provides ``add_cli_arguments(parser)`` and ``run_cli(args) -> dict``.
+This file only adds the common flags (``--preset``, ``--seed``, ``--out``), dispatches, and prints the stage's
+metrics as one JSON object on the last line of stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+# stage name -> (module, one-line help). Order is the pipeline order.
+STAGES: dict[str, tuple[str, str]] = {
+    "robot": ("ntp_lite.robot", "build the Digit-like MJCF and print its key numbers"),
+    "rollout": ("ntp_lite.rollouts", "roll out the teacher or the model-based variant into a dataset"),
+    "retarget": ("ntp_lite.retarget", "retarget human motion to the robot into an obs-only dataset"),
+    "train": ("ntp_lite.train", "train the causal transformer by masked next-token prediction"),
+    "evaluate": ("ntp_lite.evaluate", "closed-loop tracking-error evaluation of a policy"),
+    "reproduce": ("ntp_lite.reproduce", "run every built stage of a preset end to end"),
+    "bench": ("ntp_lite.bench", "benchmarks, each printed as a ratio to a reference from the same run"),
+}
+
+
+class StageNotBuilt(RuntimeError):
+    pass
+
+
+def load_stage(name: str):
+    module, _ = STAGES[name]
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name == module:
+            raise StageNotBuilt(f"stage {name!r} is not built yet (no module {module})") from None
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m ntp_lite", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="stage", required=True, metavar="STAGE")
+    for name, (_, help_text) in STAGES.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--preset", choices=("tiny", "default", "paper"), default=None,
+                       help="config preset (default: tiny when NTP_LITE_TINY=1, else default)")
+        p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+        p.add_argument("--out", default="runs", help="output folder for artifacts (default runs/)")
+        try:
+            load_stage(name).add_cli_arguments(p)
+        except StageNotBuilt:
+            p.set_defaults(_not_built=True)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "_not_built", False):
+        print(f"ntp_lite: stage {args.stage!r} is not built yet", file=sys.stderr)
+        return 2
+    metrics = load_stage(args.stage).run_cli(args)
+    print(json.dumps(metrics, sort_keys=True, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,88 @@
+"""Presets, the one tiny switch, and config hashing.
+
+Every stage owns a frozen dataclass config with three presets: ``tiny()`` (tests and notebooks under
+``pytest --nbmake``), ``default()`` (the README's main job) and ``paper()`` (the paper's studies at the largest
+scale the machine allows). :func:`for_preset` picks one by name; :func:`preset_name` resolves the name a run
+should use, reading ``NTP_LITE_TINY`` in exactly one place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any, TypeVar
+
+PRESETS = ("tiny", "default", "paper")
+TINY_ENV = "NTP_LITE_TINY"
+
+C = TypeVar("C")
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field, what came and what was expected."""
+
+
+def tiny_mode() -> bool:
+    """True when ``NTP_LITE_TINY`` is set to a true value. The only reader of that variable."""
+    return os.environ.get(TINY_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def preset_name(requested: str | None = None) -> str:
+    """The preset a run uses: ``requested`` if given, else ``tiny`` in tiny mode, else ``default``."""
+    name = requested if requested is not None else ("tiny" if tiny_mode() else "default")
+    if name not in PRESETS:
+        raise ConfigError(f"preset: unknown preset {name!r}; expected one of {PRESETS}")
+    return name
+
+
+def for_preset(cls: type[C], name: str | None = None) -> C:
+    """``cls.tiny()``, ``cls.default()`` or ``cls.paper()`` for the resolved preset ``name``."""
+    return getattr(cls, preset_name(name))()
+
+
+def to_dict(cfg: Any) -> Any:
+    """A JSON-ready view of a (nested) config dataclass."""
+    if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, (list, tuple)):
+        return [to_dict(v) for v in cfg]
+    if isinstance(cfg, dict):
+        return {str(k): to_dict(v) for k, v in cfg.items()}
+    if isinstance(cfg, Path):
+        return str(cfg)
+    if hasattr(cfg, "item") and callable(cfg.item):  # numpy scalars
+        return cfg.item()
+    return cfg
+
+
+def config_hash(*cfgs: Any, length: int = 12) -> str:
+    """Stable short hash of one or more configs (sorted-key JSON, SHA-256)."""
+    blob = json.dumps([to_dict(c) for c in cfgs], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:length]
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file and a rename, so readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode())
+
+
+def write_config_json(path: str | Path, **cfgs: Any) -> Path:
+    """Dump configs (by name) beside an artifact, with their hash."""
+    body = {name: to_dict(c) for name, c in cfgs.items()}
+    body["config_hash"] = config_hash(*cfgs.values())
+    return atomic_write_text(path, json.dumps(body, indent=2, sort_keys=True) + "\n")

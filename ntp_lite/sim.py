@@ -1,0 +1,213 @@
+"""The MuJoCo environment: 1 kHz physics, 50 Hz control, SPEC §5 observation and action.
+
+``DigitEnv`` is a Gymnasium env (registered as ``ntp_lite/Digit-v0``).
+
+* observation (49,) float32 = [filtered command (vx, vy, yaw rate) 3 | base angular velocity (gyro, base frame) 3 |
+  projected gravity R_baseᵀ·(0, 0, -1) 3 | 20 joint positions [rad] | 20 joint velocities [rad/s]], joints in
+  Agility motor-slot order (``ntp_lite.robot.ACTUATED_JOINTS``). No base linear velocity, no clock.
+* action (20,) = absolute joint position targets [rad] in the same order and units as the joint positions inside
+  the observation, held for 20 ms (20 physics steps). Targets are clipped to the joint ranges; the applied vector is
+  returned as ``info["action"]`` so a logger records exactly what the servos saw.
+* command: ``reset(options={"command": (vx, vy, yaw_rate)})`` or ``env.set_command(...)`` mid-episode; the env owns
+  a first-order low-pass (τ = 0.15 s) and observes the filtered command (teacher.md §5.3).
+* termination: base below 0.6 m, torso tilt beyond ``max_tilt`` (60°), or a diverged simulation (NaN, MuJoCo
+  warnings); ``info["fell"]`` / ``info["diverged"]`` say which. Truncation at ``episode_seconds``.
+* ``info`` carries privileged state for teachers and metrics (base position, quaternion, world linear velocity,
+  yaw, CoM), never part of the observation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from ntp_lite.config import ConfigError
+from ntp_lite.robot import Indices, RobotConfig, build_model
+
+OBS_DIM = 49
+ACTION_DIM = 20
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Environment settings. Times in seconds, angles in radians."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    control_dt: float = 0.02  # 50 Hz
+    episode_seconds: float = 10.0
+    command_tau: float = 0.15  # command low-pass time constant [s]; 0 = no filter
+    fall_height: float = 0.6  # base z below this = fall [m]
+    max_tilt: float = np.deg2rad(60.0)  # torso tilt beyond this = fall [rad]
+    render_width: int = 320
+    render_height: int = 240
+
+    def __post_init__(self):
+        n = self.control_dt / self.robot.timestep
+        if self.control_dt <= 0 or abs(n - round(n)) > 1e-9:
+            raise ConfigError(f"EnvConfig.control_dt: {self.control_dt!r} must be a positive multiple of the "
+                              f"physics timestep {self.robot.timestep}")
+        if self.episode_seconds <= 0:
+            raise ConfigError(f"EnvConfig.episode_seconds: {self.episode_seconds!r}; expected > 0")
+        if self.command_tau < 0:
+            raise ConfigError(f"EnvConfig.command_tau: {self.command_tau!r}; expected >= 0")
+        if not (0 < self.max_tilt < np.pi):
+            raise ConfigError(f"EnvConfig.max_tilt: {self.max_tilt!r}; expected (0, pi) rad")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.control_dt / self.robot.timestep))
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.episode_seconds / self.control_dt))
+
+    @classmethod
+    def default(cls) -> EnvConfig:
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> EnvConfig:
+        return cls(episode_seconds=2.0)
+
+    @classmethod
+    def paper(cls) -> EnvConfig:
+        return cls()
+
+
+def projected_gravity(quat_wxyz: np.ndarray) -> np.ndarray:
+    """R_baseᵀ·(0, 0, -1) for a base quaternion (w, x, y, z); shape (..., 4) -> (..., 3)."""
+    w, x, y, z = np.moveaxis(np.asarray(quat_wxyz, float), -1, 0)
+    # third row of R (R[2, :]) negated: R^T e_z = R[2, :]
+    return -np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
+
+
+def yaw_of(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Heading (yaw) of a quaternion (w, x, y, z) [rad]."""
+    w, x, y, z = np.moveaxis(np.asarray(quat_wxyz, float), -1, 0)
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def make_observation(command, gyro, gravity, joint_pos, joint_vel) -> np.ndarray:
+    """Pack SPEC §5's observation; every argument may carry leading batch/time dims. Returns float32 (..., 49)."""
+    return np.concatenate([np.asarray(a, np.float64) for a in (command, gyro, gravity, joint_pos, joint_vel)],
+                          axis=-1).astype(np.float32)
+
+
+class DigitEnv(gym.Env):
+    """Digit-like humanoid on flat ground (see module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None,
+                 model: mujoco.MjModel | None = None):
+        self.config = config or EnvConfig.default()
+        self.model = model if model is not None else build_model(self.config.robot)
+        self.data = mujoco.MjData(self.model)
+        self.idx = Indices.of(self.model)
+        self.render_mode = render_mode
+        lo = self.model.jnt_range[[self.model.jnt_qposadr.tolist().index(a) for a in self.idx.act_qpos], 0]
+        hi = self.model.jnt_range[[self.model.jnt_qposadr.tolist().index(a) for a in self.idx.act_qpos], 1]
+        self.action_low, self.action_high = lo.astype(np.float64), hi.astype(np.float64)
+        self.action_space = gym.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        self._renderer = None
+        self._alpha = (1.0 - np.exp(-self.config.control_dt / self.config.command_tau)
+                       if self.config.command_tau > 0 else 1.0)
+        self.command = np.zeros(3)
+        self.command_raw = np.zeros(3)
+        self.steps = 0
+
+    # -- commands ------------------------------------------------------------------------------------------------
+    def set_command(self, command) -> None:
+        """Change the raw command (vx [m/s], vy [m/s], yaw rate [rad/s]); the filtered one follows."""
+        c = np.asarray(command, float).reshape(-1)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"command: expected 3 finite numbers (vx, vy, yaw_rate), got {command!r}")
+        self.command_raw = c
+
+    def push(self, force_xy, duration: float) -> None:
+        """Apply a horizontal force [N] to the torso for ``duration`` seconds from now."""
+        self._push_force = np.array([force_xy[0], force_xy[1], 0.0])
+        self._push_steps = int(round(duration / self.config.robot.timestep))
+
+    # -- gym API ---------------------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        mujoco.mj_resetDataKeyframe(self.model, self.data, self.idx.key_stand)
+        mujoco.mj_forward(self.model, self.data)
+        self.set_command(options.get("command", (0.0, 0.0, 0.0)))
+        self.command = self.command_raw.copy() if options.get("command_settled", False) else np.zeros(3)
+        self.steps = 0
+        self._push_force, self._push_steps = np.zeros(3), 0
+        return self._obs(), self._info(fell=False, diverged=False)
+
+    def step(self, action):
+        a = np.asarray(action, np.float64).reshape(-1)
+        if a.shape != (ACTION_DIM,):
+            raise ValueError(f"action: expected shape ({ACTION_DIM},), got {np.shape(action)}")
+        a = np.clip(a, self.action_low, self.action_high)
+        if not np.all(np.isfinite(a)):
+            a = self.data.ctrl.copy()  # never feed NaN to the servos; the episode ends as diverged below
+            diverged = True
+        else:
+            diverged = False
+        self.data.ctrl[:] = a
+        self.command = self.command + self._alpha * (self.command_raw - self.command)
+        for _ in range(self.config.substeps):
+            if self._push_steps > 0:
+                self.data.xfrc_applied[self.idx.torso, :3] = self._push_force
+                self._push_steps -= 1
+            else:
+                self.data.xfrc_applied[self.idx.torso, :3] = 0.0
+            mujoco.mj_step(self.model, self.data)
+        self.steps += 1
+        diverged = diverged or not self._state_ok()
+        fell = diverged or self._fallen()
+        truncated = (self.steps >= self.config.max_steps) and not fell
+        obs = self._obs() if not diverged else np.zeros(OBS_DIM, np.float32)
+        info = self._info(fell=fell, diverged=diverged)
+        info["action"] = a
+        return obs, 0.0, bool(fell), bool(truncated), info
+
+    def render(self):
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.config.render_height, self.config.render_width)
+        self._renderer.update_scene(self.data, camera="track")
+        return self._renderer.render().copy()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- internals -------------------------------------------------------------------------------------------------
+    def _state_ok(self) -> bool:
+        warn = any(self.data.warning[w].number > 0 for w in (mujoco.mjtWarning.mjWARN_BADQACC,
+                                                               mujoco.mjtWarning.mjWARN_BADQPOS,
+                                                               mujoco.mjtWarning.mjWARN_BADQVEL))
+        return not warn and bool(np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel)))
+
+    def _fallen(self) -> bool:
+        g = projected_gravity(self.data.qpos[3:7])
+        tilt = np.arccos(np.clip(-g[2], -1.0, 1.0))
+        return bool(self.data.qpos[2] < self.config.fall_height or tilt > self.config.max_tilt)
+
+    def _obs(self) -> np.ndarray:
+        d = self.data
+        return make_observation(self.command, d.qvel[3:6], projected_gravity(d.qpos[3:7]),
+                                d.qpos[self.idx.act_qpos], d.qvel[self.idx.act_dof])
+
+    def _info(self, fell: bool, diverged: bool) -> dict:
+        d = self.data
+        return {
+            "time": float(d.time), "fell": fell, "diverged": diverged,
+            "base_pos": d.qpos[0:3].copy(), "base_quat": d.qpos[3:7].copy(),
+            "base_lin_vel": d.qvel[0:3].copy(), "base_ang_vel": d.qvel[3:6].copy(),
+            "yaw": float(yaw_of(d.qpos[3:7])), "com": d.subtree_com[self.idx.torso].copy(),
+            "command_raw": self.command_raw.copy(), "command": self.command.copy(),
+        }
+
