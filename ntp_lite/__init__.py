@@ -21,7 +21,19 @@ _EXPORTS: dict[str, str] = {
     "export_xml": "ntp_lite.robot",
     "EnvConfig": "ntp_lite.sim",
     "DigitEnv": "ntp_lite.sim",
+    "TeacherConfig": "ntp_lite.teacher",
+    "Teacher": "ntp_lite.teacher",
+    "RolloutConfig": "ntp_lite.rollouts",
+    "rollout": "ntp_lite.rollouts",
+    "run_episode": "ntp_lite.rollouts",
+    "EvalConfig": "ntp_lite.evaluate",
+    "evaluate": "ntp_lite.evaluate",
+    "TeacherPolicy": "ntp_lite.evaluate",
 }
+_EXPORTS.update({name: "ntp_lite.dataset" for name in (
+    "OBS_DIM", "ACTION_DIM", "FPS", "OBS_FIELDS", "OBS_NAMES", "ACTION_NAMES", "JOINT_NAMES", "TASKS", "Episode",
+    "DatasetError", "TrajectoryDataset", "GenerateResult", "generate", "finalize", "write_dataset", "open_dataset",
+    "combined_stats")})
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 

@@ -419,3 +419,76 @@ def run_cli(args) -> dict:
     write_config_json(out / "robot" / "config.json", robot=cfg)
     return {**summary(build_model(cfg)), "xml": str(xml)}
 
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Inspection helpers (notebook 01, data card).
+
+#: The real Agility Digit v3 (digit_model.md §0, §2, §8.1), for side-by-side tables.
+DIGIT_FACTS = {"height_m": 1.6, "mass_kg": 45.0, "dof": 30, "actuated": 20}
+
+#: Real Digit joint torque limit [N·m] and velocity limit [rad/s] per joint (§8.1). The toe entries are the
+#: toe A/B motors (41.98 N·m each), which the kit replaces by toe pitch/roll servos (≈ 80 / 24 N·m, §9).
+DIGIT_MOTORS = {
+    "hip_roll": (126.68, 4.58), "hip_yaw": (79.18, 7.33), "hip_pitch": (216.93, 8.51), "knee": (231.32, 8.51),
+    "toe_pitch": (41.98, 11.52), "toe_roll": (41.98, 11.52),
+    "shoulder_roll": (126.68, 4.58), "shoulder_pitch": (126.68, 4.58), "shoulder_yaw": (79.18, 7.33),
+    "elbow": (126.68, 4.58),
+}
+
+
+def joint_table(model: mujoco.MjModel):
+    """One row per hinge joint of a compiled model (a ``pandas.DataFrame``), the real Digit's numbers beside.
+
+    Columns: joint (index), motor slot (-1 = passive), child body, body mass [kg], range [deg] of the kit and
+    of the real robot (§4), nominal q [rad], kp [N·m/rad], kv [N·m·s/rad], force limit of the kit [N·m],
+    torque and velocity limits of the real motor [N·m, rad/s], armature [kg·m²], damping [N·m·s/rad].
+    """
+    import pandas as pd
+
+    rows = []
+    for j in range(model.njnt):
+        if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+            continue
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+        side, base = name.split("_", 1)
+        lo, hi = np.deg2rad(_JOINTS_L[base][3])
+        real = (lo, hi) if side == "left" else (-hi, -lo)
+        act = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        body = int(model.jnt_bodyid[j])
+        dof = int(model.jnt_dofadr[j])
+        torque, vel = DIGIT_MOTORS.get(base, (np.nan, np.nan))
+        rows.append({
+            "joint": name, "slot": act, "body": mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body),
+            "mass_kg": float(model.body_mass[body]),
+            "range_deg": tuple(np.round(np.rad2deg(model.jnt_range[j]), 1)),
+            "digit_range_deg": tuple(np.round(np.rad2deg(real), 1)),
+            "q_nom_rad": float(model.qpos0[model.jnt_qposadr[j]]),
+            "kp": float(model.actuator_gainprm[act, 0]) if act >= 0 else np.nan,
+            "kv": float(-model.actuator_biasprm[act, 2]) if act >= 0 else np.nan,
+            "force_limit_Nm": float(model.actuator_forcerange[act, 1]) if act >= 0 else np.nan,
+            "digit_torque_limit_Nm": torque, "digit_velocity_limit_rad_s": vel,
+            "armature": float(model.dof_armature[dof]), "damping": float(model.dof_damping[dof]),
+        })
+    return pd.DataFrame(rows).set_index("joint")
+
+
+def digit_comparison(model: mujoco.MjModel):
+    """Whole-robot numbers of the kit model next to the real Digit's (a ``pandas.DataFrame``).
+
+    Height is the top of the head at the keyframe [m]; DoF counts the free base (6) plus independent joints.
+    """
+    import pandas as pd
+
+    data = mujoco.MjData(model)
+    idx = Indices.of(model)
+    mujoco.mj_resetDataKeyframe(model, data, idx.key_stand)
+    mujoco.mj_forward(model, data)
+    def half_height(g):  # upright, world-aligned torso geoms: a box or a vertical cylinder
+        return model.geom_size[g][1 if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER else 2]
+
+    torso_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == idx.torso]
+    top = max(data.geom_xpos[g][2] + half_height(g) for g in torso_geoms)
+    kit = {"height_m": float(top), "mass_kg": float(model.body_subtreemass[idx.torso]),
+           "dof": int(model.nv - model.neq), "actuated": int(model.nu)}
+    return pd.DataFrame({"digit": DIGIT_FACTS, "kit": kit})

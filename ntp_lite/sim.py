@@ -19,16 +19,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
 from ntp_lite.config import ConfigError
+from ntp_lite.dataset import ACTION_DIM, OBS_DIM
 from ntp_lite.robot import Indices, RobotConfig, build_model
-
-OBS_DIM = 49
-ACTION_DIM = 20
 
 
 @dataclass(frozen=True)
@@ -211,3 +210,35 @@ class DigitEnv(gym.Env):
             "command_raw": self.command_raw.copy(), "command": self.command.copy(),
         }
 
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Standing under pure PD (notebook 01, tests).
+class StandResult(NamedTuple):
+    """Per control step of :func:`stand`: time [s], base height [m], torso tilt [rad]; ``fell`` if it fell."""
+
+    time: np.ndarray  # (T,)
+    height: np.ndarray  # (T,)
+    tilt: np.ndarray  # (T,)
+    start_height: float
+    fell: bool
+
+
+def stand(env: DigitEnv, seconds: float = 5.0) -> StandResult:
+    """Reset ``env`` to the keyframe and hold its targets (ctrl = q_nom) for ``seconds`` with servos alone.
+
+    No balance controller: this shows what the PD gains and the geometry do on their own (digit_model.md V13).
+    """
+    env.reset(seed=0)
+    target = env.model.key_ctrl[env.idx.key_stand].copy()
+    start = float(env.data.qpos[2])
+    t, z, tilt = [], [], []
+    fell = False
+    for _ in range(int(round(seconds / env.config.control_dt))):
+        obs, _, fell, _, info = env.step(target)
+        t.append(info["time"])
+        z.append(info["base_pos"][2])
+        tilt.append(float(np.arccos(np.clip(-obs[8], -1.0, 1.0))))
+        if fell:
+            break
+    return StandResult(np.array(t), np.array(z), np.array(tilt), start, bool(fell))

@@ -1,0 +1,341 @@
+"""Teacher and model-based rollouts: commands, pushes, randomization, and the episodes they make.
+
+Two sources (teacher.md §5, §9; the paper's §Dataset):
+
+* ``teacher`` — complete trajectories: SPEC §5 observation + the 20 position targets the teacher sent.
+* ``model_based`` — the same controller family treated as a torque-level controller, so actions are withheld
+  (``action`` = 0, ``has_action`` = false), with per-episode randomized walking height ("leg length"), step
+  clearance and floor bounciness, and a wider command range that includes backward walking.
+
+Each 10 s episode starts at the ``stand`` keyframe, steps in place for a 1 s zero-command warm-up, then follows
+one command drawn from a clipped normal (optionally changed mid-episode). Falls end the episode; fallen episodes
+are counted in the metrics and dropped from the dataset (``ntp_lite.dataset.generate``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ntp_lite.config import ConfigError, config_hash, for_preset, to_dict
+from ntp_lite.dataset import ACTION_DIM, Episode, generate, open_dataset
+from ntp_lite.robot import RobotConfig
+from ntp_lite.sim import DigitEnv, EnvConfig
+from ntp_lite.teacher import Teacher, TeacherConfig
+
+SOURCES = ("teacher", "model_based")
+
+
+@dataclass(frozen=True)
+class CommandRange:
+    """Clipped-normal command sampling: value = clip(N(mean, std), lo, hi), per axis (vx, vy, yaw rate)."""
+
+    # teacher defaults: the paper's RL box vx [0, 1.0], vy [-0.5, 0.5], yaw [-0.5, 0.5], narrowed to where the
+    # teacher follows: vx <= 0.85 (it falls at 1.0), |vy| <= 0.15 (feet cross beyond), see data_cards/teacher_rollouts.md
+    mean: tuple[float, float, float] = (0.45, 0.0, 0.0)
+    std: tuple[float, float, float] = (0.3, 0.08, 0.25)
+    lo: tuple[float, float, float] = (0.0, -0.15, -0.5)
+    hi: tuple[float, float, float] = (0.85, 0.15, 0.5)
+    # the teacher's envelope (teacher.md §5.2): yaw rate limited at speed, feet cross when turning fast
+    yaw_limit_fast: float = 0.4  # |yaw| cap when |vx| > fast_speed
+    fast_speed: float = 0.3
+    backward_fraction: float = 0.0  # share of episodes drawn from U(backward_lo, 0) in vx instead
+    backward_lo: float = -0.5
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        c = np.clip(rng.normal(self.mean, self.std), self.lo, self.hi)
+        if self.backward_fraction > 0 and rng.random() < self.backward_fraction:
+            c[0] = rng.uniform(self.backward_lo, 0.0)
+        if abs(c[0]) > self.fast_speed:
+            c[2] = np.clip(c[2], -self.yaw_limit_fast, self.yaw_limit_fast)
+        return c
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """One rollout job. Times [s], forces [N]."""
+
+    source: str = "teacher"
+    episodes: int = 400
+    env: EnvConfig = field(default_factory=EnvConfig)
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    commands: CommandRange = field(default_factory=CommandRange)
+    warmup: float = 1.0
+    command_changes: int = 0  # extra mid-episode command draws (piecewise-constant segments)
+    push_probability: float = 0.0
+    push_force: tuple[float, float] = (60.0, 60.0)  # U(lo, hi) [N], fixed random horizontal direction
+    push_duration: float = 0.1
+    push_window: tuple[float, float] = (2.0, 8.0)
+    # model-based randomization (teacher.md §9), drawn per episode when randomize=True
+    randomize: bool = False
+    torso_height_range: tuple[float, float] = (0.94, 1.00)
+    swing_apex_range: tuple[float, float] = (0.05, 0.10)
+    floor_timeconst_range: tuple[float, float] = (0.003, 0.015)  # log-uniform
+    floor_dampratio_range: tuple[float, float] = (0.5, 1.0)
+    shard_size: int = 50
+    fixed_command: tuple[float, float, float] | None = None
+
+    def __post_init__(self):
+        if self.source not in SOURCES:
+            raise ConfigError(f"RolloutConfig.source: unknown source {self.source!r}; expected one of {SOURCES}")
+        if self.episodes < 1:
+            raise ConfigError(f"RolloutConfig.episodes: {self.episodes!r}; expected >= 1")
+        if not (0.0 <= self.push_probability <= 1.0):
+            raise ConfigError(f"RolloutConfig.push_probability: {self.push_probability!r}; expected [0, 1]")
+        if self.warmup < 0 or self.warmup >= self.env.episode_seconds:
+            raise ConfigError(f"RolloutConfig.warmup: {self.warmup!r}; expected [0, episode_seconds)")
+        if self.fixed_command is not None and (len(self.fixed_command) != 3
+                                               or not np.all(np.isfinite(self.fixed_command))):
+            raise ConfigError(f"RolloutConfig.fixed_command: {self.fixed_command!r}; expected 3 finite numbers")
+
+    @classmethod
+    def for_source(cls, source: str, preset: str | None = None) -> RolloutConfig:
+        base = for_preset(cls, preset)
+        if source == "model_based":
+            # wider commands incl. backward walking; the controller family is validated to vx [-0.5, 0.8],
+            # |vy| <= 0.15, |yaw| <= 0.5 (teacher.md §9), so the paper's [-1, 1] box is narrowed to that
+            cmds = CommandRange(mean=(0.3, 0.0, 0.0), std=(0.3, 0.08, 0.25), lo=(-0.5, -0.15, -0.5),
+                                hi=(0.8, 0.15, 0.5), backward_fraction=0.3)
+            return dataclasses.replace(base, source=source, commands=cmds, randomize=True,
+                                       episodes=max(1, base.episodes // 2))
+        if source not in SOURCES:
+            raise ConfigError(f"RolloutConfig.source: unknown source {source!r}; expected one of {SOURCES}")
+        return dataclasses.replace(base, source=source)
+
+    @classmethod
+    def default(cls) -> RolloutConfig:
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> RolloutConfig:
+        return cls(episodes=2, env=EnvConfig.tiny(), warmup=0.5, shard_size=1)
+
+    @classmethod
+    def paper(cls) -> RolloutConfig:
+        return cls(episodes=10_000, shard_size=100)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class EpisodeResult:
+    """An episode plus privileged traces for plots and metrics (never stored as observation or action)."""
+
+    episode: Episode
+    base_pos: np.ndarray  # (T, 3) [m]
+    base_vel_heading: np.ndarray  # (T, 2) planar base velocity in the heading frame [m/s]
+    yaw: np.ndarray  # (T,) [rad]
+    command: np.ndarray  # (T, 3) filtered command
+    footholds: np.ndarray  # (T, 2) planned foothold u in the heading frame [m]
+    stance: np.ndarray  # (T,) 0 left / 1 right
+    fell: bool
+    fall_time: float | None
+
+
+def _draw_episode(cfg: RolloutConfig, seed: int) -> dict:
+    """Every random draw of one episode, from its seed alone."""
+    rng = np.random.default_rng(seed)
+    dur = cfg.env.episode_seconds
+    if cfg.fixed_command is not None:
+        schedule = [(0.0, [0.0, 0.0, 0.0]), (cfg.warmup, list(map(float, cfg.fixed_command)))]
+    else:
+        schedule = [(0.0, [0.0, 0.0, 0.0]), (cfg.warmup, cfg.commands.sample(rng).tolist())]
+        if cfg.command_changes:
+            times = np.sort(rng.uniform(cfg.warmup + 1.0, dur, size=cfg.command_changes))
+            schedule += [(float(t), cfg.commands.sample(rng).tolist()) for t in times]
+    draws = {"schedule": schedule}
+    if rng.random() < cfg.push_probability:
+        ang = rng.uniform(-np.pi, np.pi)
+        f = rng.uniform(*cfg.push_force)
+        draws["push"] = {"time": float(rng.uniform(*cfg.push_window)), "force": [f * np.cos(ang), f * np.sin(ang)],
+                         "duration": cfg.push_duration}
+    if cfg.randomize:
+        zb = float(rng.uniform(*cfg.torso_height_range))
+        draws["teacher"] = {"torso_height": zb, "alip_height": zb - 0.06,
+                            "swing_apex": float(rng.uniform(*cfg.swing_apex_range))}
+        tc = float(np.exp(rng.uniform(*np.log(cfg.floor_timeconst_range))))
+        draws["floor_solref"] = [tc, float(rng.uniform(*cfg.floor_dampratio_range))]
+        draws["floor_solimp"] = [float(rng.uniform(0.80, 0.95)), float(rng.uniform(0.95, 0.995)),
+                                 float(rng.uniform(0.001, 0.01)), 0.5, 2.0]
+    return draws
+
+
+def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: bool = False):
+    """Roll out one episode of ``cfg`` with the teacher on ``env``. Returns (EpisodeResult, frames or None)."""
+    draws = _draw_episode(cfg, seed)
+    model = env.model
+    floor = env.idx.floor_geom
+    nominal = RobotConfig.default()
+    model.geom_solref[floor] = draws.get("floor_solref", list(nominal.floor_solref))
+    model.geom_solimp[floor] = draws.get("floor_solimp", [0.9, 0.95, 0.001, 0.5, 2.0])
+    tcfg = dataclasses.replace(cfg.teacher, **draws.get("teacher", {}))
+    teacher = Teacher(model, tcfg)
+    schedule = draws["schedule"]
+    obs, info = env.reset(seed=int(seed % 2**31), options={"command": schedule[0][1]})
+    teacher.reset(env.data)
+    n = cfg.env.max_steps
+    obs_l, act_l, pos_l, vel_l, yaw_l, cmd_l, u_l, st_l, frames = [], [], [], [], [], [], [], [], []
+    seg = 1
+    push = draws.get("push")
+    fell, fall_time = False, None
+    for k in range(n):
+        t = k * cfg.env.control_dt
+        while seg < len(schedule) and t >= schedule[seg][0] - 1e-9:
+            env.set_command(schedule[seg][1])
+            seg += 1
+        if push is not None and abs(t - push["time"]) < cfg.env.control_dt / 2:
+            env.push(push["force"], push["duration"])
+        targets, tinfo = teacher.act(env.data, env.command)
+        obs_l.append(obs)
+        pos_l.append(info["base_pos"])
+        yaw_l.append(info["yaw"])
+        c, s = np.cos(info["yaw"]), np.sin(info["yaw"])
+        v = info["base_lin_vel"]
+        vel_l.append((c * v[0] + s * v[1], -s * v[0] + c * v[1]))
+        cmd_l.append(env.command.copy())
+        u_l.append(tinfo["foothold"])
+        st_l.append(tinfo["stance"])
+        obs, _, terminated, truncated, info = env.step(targets)
+        act_l.append(info["action"])
+        if record_frames:
+            frames.append(env.render())
+        if terminated:
+            fell, fall_time = True, float(info["time"])
+            break
+    T = len(obs_l)
+    complete = cfg.source == "teacher"
+    actions = np.asarray(act_l, np.float32) if complete else np.zeros((T, ACTION_DIM), np.float32)
+    meta = {
+        "origin": "teacher:alip" if complete else f"model_based:{'randomized' if cfg.randomize else 'default'}",
+        "seed": int(seed), "command_schedule": schedule, "fell": fell, "fall_time_s": fall_time,
+        "push": push, "randomization": {k: v for k, v in draws.items() if k not in ("schedule", "push")},
+        "generator_config_hash": config_hash(cfg, draws),
+    }
+    res = EpisodeResult(
+        episode=Episode(obs=np.asarray(obs_l, np.float32), action=actions, has_action=np.full(T, complete),
+                        task=cfg.source, meta=meta),
+        base_pos=np.asarray(pos_l), base_vel_heading=np.asarray(vel_l), yaw=np.asarray(yaw_l),
+        command=np.asarray(cmd_l), footholds=np.asarray(u_l), stance=np.asarray(st_l), fell=fell,
+        fall_time=fall_time)
+    res.episode.meta.update(velocity_metrics(res, cfg))
+    return res, (frames if record_frames else None)
+
+
+def velocity_metrics(res: EpisodeResult, cfg: RolloutConfig) -> dict:
+    """Planar velocity error against the filtered command, after the first second of walking [m/s].
+
+    ``velocity_error``: mean over t > warmup + 1 s of ‖v̄(t) − c(t)‖, where v̄ is the planar base velocity in the
+    heading frame averaged over one gait cycle (two steps), which removes the ±0.1 m/s lateral sway within a
+    step. ``velocity_error_instant``: the same with the instantaneous velocity. ``achieved_vx``: mean heading
+    velocity over the last half of the episode.
+    """
+    dt = cfg.env.control_dt
+    t = np.arange(len(res.base_vel_heading)) * dt
+    win = max(1, int(round(2 * cfg.teacher.step_period / dt)))
+    v = res.base_vel_heading
+    if len(v) == 0:
+        return {"velocity_error": None, "velocity_error_instant": None, "achieved_vx": None}
+    kernel = np.ones(win) / win
+    vbar = np.stack([np.convolve(v[:, i], kernel, mode="full")[: len(v)] for i in range(2)], axis=1)
+    mask = t > cfg.warmup + 1.0 + win * dt
+    cmd = res.command[:, :2]
+    if not mask.any():
+        return {"velocity_error": None, "velocity_error_instant": None, "achieved_vx": None}
+    half = t > t[-1] / 2
+    return {
+        "velocity_error": float(np.mean(np.linalg.norm(vbar[mask] - cmd[mask], axis=1))),
+        "velocity_error_instant": float(np.mean(np.linalg.norm(v[mask] - cmd[mask], axis=1))),
+        "achieved_vx": float(np.mean(v[half, 0])),
+    }
+
+
+class EpisodeMaker:
+    """Picklable ``make_episode(seed) -> Episode`` for ``dataset.generate``; builds its env once per process."""
+
+    def __init__(self, cfg: RolloutConfig):
+        self.cfg = cfg
+        self._env = None
+
+    def __getstate__(self):
+        return {"cfg": self.cfg, "_env": None}
+
+    def __call__(self, seed: int) -> Episode:
+        if self._env is None:
+            self._env = DigitEnv(self.cfg.env)
+        res, _ = run_episode(self._env, self.cfg, seed)
+        return res.episode
+
+
+def rollout(cfg: RolloutConfig, out: str | Path, *, seed: int = 0, jobs: int = 1,
+            shard: tuple[int, int] | None = None, progress: bool = True) -> dict:
+    """Generate ``cfg.episodes`` episodes into a dataset under ``out`` (resumable). Returns SPEC §6 metrics."""
+    out = Path(out)
+    t0 = time.perf_counter()
+    result = generate(out, EpisodeMaker(cfg), cfg.episodes, seed=seed, config=to_dict(cfg),
+                      shard_size=cfg.shard_size, jobs=jobs, shard=shard, progress=progress)
+    wall = time.perf_counter() - t0
+    metrics = {"episodes": result.attempted, "falls": result.falls, "fall_rate": result.fall_rate,
+               "dataset": str(out), "kept": result.episodes_written, "shards_done": len(result.shards_done),
+               "shards_skipped": len(result.shards_skipped)}
+    if result.shards_done:
+        n_new = sum(1 for r in result.records)  # attempts covered by this call
+        done_frac = len(result.shards_done) / max(1, len(result.shards_done) + len(result.shards_skipped))
+        metrics["episodes_per_hour"] = float(n_new * done_frac / wall * 3600.0)
+    if result.finalized:
+        ds = open_dataset(out)
+        errs = [ep.meta.get("velocity_error") for ep in ds.episodes]
+        errs = [e for e in errs if e is not None]
+        metrics["mean_velocity_error"] = float(np.mean(errs)) if errs else None
+        ach = [ep.meta.get("achieved_vx") for ep in ds.episodes if ep.meta.get("achieved_vx") is not None]
+        metrics["mean_achieved_vx"] = float(np.mean(ach)) if ach else None
+    return metrics
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def _parse_command(text: str) -> tuple[float, float, float]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise ConfigError(f"--command: expected vx,vy,yaw_rate (three numbers), got {text!r}")
+    return vals
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ConfigError(f"--shard: expected i/n, got {text!r}") from None
+    return i, n
+
+
+def add_cli_arguments(parser) -> None:
+    parser.add_argument("--source", choices=SOURCES, default="teacher", help="which controller rolls out")
+    parser.add_argument("--episodes", type=int, default=None, help="number of episodes (default: preset)")
+    parser.add_argument("--command", default=None,
+                        help="fixed command vx,vy,yaw_rate after the warm-up; write negatives as --command=-0.5,0,0")
+    parser.add_argument("--push-probability", type=float, default=None, help="share of episodes with one push")
+    parser.add_argument("--seconds", type=float, default=None, help="episode length [s] (default: preset)")
+    parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+    parser.add_argument("--shard", default=None, help="run only shards k with k %% n == i, as i/n")
+
+
+def run_cli(args) -> dict:
+    cfg = RolloutConfig.for_source(args.source, args.preset)
+    over = {}
+    if args.episodes is not None:
+        over["episodes"] = args.episodes
+    if args.command is not None:
+        over["fixed_command"] = _parse_command(args.command)
+    if args.push_probability is not None:
+        over["push_probability"] = args.push_probability
+    if args.seconds is not None:
+        over["env"] = dataclasses.replace(cfg.env, episode_seconds=args.seconds)
+    cfg = dataclasses.replace(cfg, **over)
+    tag = f"{cfg.source}-{config_hash(cfg, args.seed)}"
+    shard = _parse_shard(args.shard) if args.shard else None
+    return rollout(cfg, Path(args.out) / "datasets" / tag, seed=args.seed, jobs=args.jobs, shard=shard)

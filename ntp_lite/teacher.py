@@ -1,0 +1,295 @@
+"""A training-free walking teacher: ALIP one-step foot placement emitting 20 joint position targets at 50 Hz.
+
+Design: ``shared/design/teacher.md`` (section numbers below refer to it). Per 50 Hz tick:
+
+1. gait clock (§3.1): fixed step period T, stance switch at s >= 1 or on swing-foot touchdown after s > 0.5;
+2. privileged state (§3.2): CoM c, CoM velocity ċ, stance sole point p_st, angular momentum about the stance point
+   L = L_com + M·(c - p_st) × ċ, all in the measured heading frame;
+3. ALIP prediction to the end of the step and the foothold u that gives the desired end-of-next-step momentum
+   (§3.3-3.4), with a velocity integrator on v_x (§3.5);
+4. a cosine swing trajectory to u (§3.6), heading integration with the measured step duration (§3.7);
+5. per-leg damped-least-squares IK from a torso target (the stance hip becomes the torso attitude and height
+   controller, §3.8-3.9), with the tarsus column folded into the knee (tarsus = c0 - knee);
+6. feed-forward torques folded into the targets as q* = q_IK + τ/kp (§3.10); counter-swinging arms (§3.11).
+
+The teacher reads privileged simulator state (a teacher may); the student only ever sees SPEC §5's observation.
+``act`` makes no random draws: given the model, the config and the state it is deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ntp_lite.config import ConfigError
+from ntp_lite.robot import ACTUATED_JOINTS, LEG_ACTUATED, SERVO_GAINS, TARSUS_C0, Indices
+from ntp_lite.sim import yaw_of
+
+G = 9.81
+
+
+@dataclass(frozen=True)
+class TeacherConfig:
+    """Controller parameters (teacher.md §4.2). Lengths [m], times [s], torques [N·m]."""
+
+    step_period: float = 0.36  # T; a multiple of the 20 ms tick (teacher.md §3.1: 0.35 s ran as 0.36 s)
+    step_width: float = 0.30  # w
+    torso_height: float = 0.98  # z_b, torso origin above the stance sole
+    alip_height: float = 0.92  # H (= z_b - 0.06)
+    swing_apex: float = 0.08  # h_c
+    swing_land: float = 0.8  # s_land
+    touchdown_after: float = 0.5
+    max_step_x: float = 0.45
+    step_y_range: tuple[float, float] = (0.10, 0.50)
+    ik_damping: float = 1e-4
+    ik_iterations: int = 15
+    ik_step_clip: float = 0.3
+    ik_tolerance: float = 1e-4
+    knee_ff_ramp: float = 0.15
+    knee_ff_limit: float = 150.0
+    hip_roll_support: float = 30.0
+    torso_damping: float = 120.0  # K_d [N·m·s/rad]
+    velocity_gain: float = 1.25  # k_v: L_y* = M·H·(k_v·v_x + I_x); compensates the end-of-step/mean-velocity gap
+    integrator_gain: float = 1.0  # k_i [1/s]
+    integrator_limit: float = 0.3  # I_max [m/s]
+    integrator_start: float = 0.0  # [s]
+    arm_swing_gain: float = 0.6  # shoulder-pitch counter-swing per rad of opposite hip-pitch deviation
+    arm_swing_limit: float = 0.2  # [rad]
+    slew_linear: float = 10.0  # command slew limit [m/s²] (after the env's 0.15 s low-pass)
+    slew_yaw: float = 10.0  # [rad/s²]
+
+    def __post_init__(self):
+        for name in ("step_period", "step_width", "torso_height", "alip_height", "swing_land", "ik_damping",
+                     "slew_linear", "slew_yaw"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"TeacherConfig.{name}: {getattr(self, name)!r}; expected > 0")
+        if not (0.0 <= self.swing_apex <= 0.15):
+            raise ConfigError(f"TeacherConfig.swing_apex: {self.swing_apex!r}; expected [0, 0.15] m")
+        if self.alip_height >= self.torso_height + 0.05:
+            raise ConfigError(f"TeacherConfig.alip_height: {self.alip_height!r} must be below torso_height")
+        lo, hi = self.step_y_range
+        if not (0 < lo < hi):
+            raise ConfigError(f"TeacherConfig.step_y_range: {self.step_y_range!r}; expected 0 < lo < hi")
+
+    @classmethod
+    def default(cls) -> TeacherConfig:
+        return cls()
+
+    tiny = default
+    paper = default
+
+
+class Teacher:
+    """``Teacher(model, config)``; ``reset(data)`` at the start of an episode; ``act(data, command) -> (targets, info)``."""
+
+    def __init__(self, model: mujoco.MjModel, config: TeacherConfig | None = None):
+        self.model, self.cfg = model, config or TeacherConfig.default()
+        self.idx = Indices.of(model)
+        self.scratch = mujoco.MjData(model)
+        m = model
+        jid = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ACTUATED_JOINTS + ("left_tarsus",
+                                                                                                  "right_tarsus")}
+        self.jid = jid
+        # per side: dof indices of the 6 actuated leg joints (knee column gets the tarsus folded in)
+        self.leg_dofs = [np.array([m.jnt_dofadr[jid[f"{s}_{j}"]] for j in LEG_ACTUATED]) for s in ("left", "right")]
+        self.leg_qpos = [np.array([m.jnt_qposadr[jid[f"{s}_{j}"]] for j in LEG_ACTUATED]) for s in ("left", "right")]
+        self.tarsus_dof = [m.jnt_dofadr[jid[f"{s}_tarsus"]] for s in ("left", "right")]
+        self.tarsus_qpos = [m.jnt_qposadr[jid[f"{s}_tarsus"]] for s in ("left", "right")]
+        self.slot = {n: i for i, n in enumerate(ACTUATED_JOINTS)}
+        self.kp = np.array([SERVO_GAINS[n.split("_", 1)[1]][0] for n in ACTUATED_JOINTS])
+        jr = np.array([m.jnt_range[jid[n]] for n in ACTUATED_JOINTS])
+        self.lo, self.hi = jr[:, 0], jr[:, 1]
+        self.q_nom = m.key_ctrl[self.idx.key_stand].copy()
+        self.mass = float(m.body_subtreemass[self.idx.torso])
+        self.reset(None)
+
+    # ------------------------------------------------------------------------------------------------------------
+    def reset(self, data: mujoco.MjData | None) -> None:
+        self.stance = 0  # 0 = left stance (the right foot takes the first step), 1 = right stance
+        self.t0 = 0.0 if data is None else float(data.time)
+        self.psi_star = 0.0 if data is None else float(yaw_of(data.qpos[3:7]))
+        self.d0 = None
+        self.integ = 0.0
+        self.vx_samples: list[float] = []
+        self.cmd = np.zeros(3)
+        self.steps_taken = 0
+
+    def _slew(self, command) -> np.ndarray:
+        c = np.asarray(command, float)
+        dt = 0.02
+        lim = np.array([self.cfg.slew_linear, self.cfg.slew_linear, self.cfg.slew_yaw]) * dt
+        self.cmd = self.cmd + np.clip(c - self.cmd, -lim, lim)
+        return self.cmd
+
+    def _swing_contact(self, data, swing: int) -> bool:
+        g = self.idx.foot_geoms[swing]
+        for i in range(data.ncon):
+            c = data.contact[i]
+            if (c.geom1 == g or c.geom2 == g) and (c.geom1 == self.idx.floor_geom or c.geom2 == self.idx.floor_geom):
+                return True
+        return False
+
+    def act(self, data: mujoco.MjData, command) -> tuple[np.ndarray, dict]:
+        """One 50 Hz tick. ``command`` = (vx [m/s], vy [m/s], yaw rate [rad/s]) in the heading frame."""
+        cfg, m = self.cfg, self.model
+        vx, vy, wz = self._slew(command)
+        T = cfg.step_period
+        t = float(data.time)
+        mujoco.mj_forward(m, data)  # fresh kinematics, CoM and momenta for the current state
+
+        # --- 3.1 gait clock ----------------------------------------------------------------------------------------
+        s = (t - self.t0) / T
+        swing = 1 - self.stance
+        if s >= 1.0 - 1e-9 or (s > cfg.touchdown_after and self._swing_contact(data, swing)):
+            t_step = t - self.t0
+            if self.vx_samples and t > cfg.integrator_start:
+                vbar = float(np.mean(self.vx_samples))
+                self.integ = float(np.clip(self.integ + cfg.integrator_gain * (vx - vbar) * t_step,
+                                           -cfg.integrator_limit, cfg.integrator_limit))
+            self.psi_star += wz * t_step
+            self.stance, swing = swing, self.stance
+            self.t0, s, self.d0 = t, 0.0, None
+            self.vx_samples = []
+            self.steps_taken += 1
+        sigma = 1.0 if self.stance == 0 else -1.0
+
+        # --- 3.2 state ----------------------------------------------------------------------------------------------
+        M, H = self.mass, cfg.alip_height
+        w = np.sqrt(G / H)
+        c = data.subtree_com[self.idx.torso].copy()
+        cdot = data.subtree_linvel[self.idx.torso].copy()
+        p_st = data.site_xpos[self.idx.foot_sites[self.stance]].copy()
+        p_sw = data.site_xpos[self.idx.foot_sites[swing]].copy()
+        L = data.subtree_angmom[self.idx.torso] + M * _cross(c - p_st, cdot)
+        psi = float(yaw_of(data.qpos[3:7]))
+        Rh = _rotz(psi)
+        x, y = (Rh.T @ (c - p_st))[:2]
+        Lx, Ly = (Rh.T @ L)[:2]
+        self.vx_samples.append(float((Rh.T @ cdot)[0]))
+
+        # --- 3.3-3.4 ALIP prediction and foothold ----------------------------------------------------------------
+        Tr = max(0.0, (1.0 - s) * T)
+        Cr, Sr = np.cosh(w * Tr), np.sinh(w * Tr)
+        MHw = M * H * w
+        x_e = Cr * x + Sr / MHw * Ly
+        Ly_e = MHw * Sr * x + Cr * Ly
+        y_e = Cr * y - Sr / MHw * Lx
+        Lx_e = -MHw * Sr * y + Cr * Lx
+        C, S = np.cosh(w * T), np.sinh(w * T)
+        Ly_star = M * H * (cfg.velocity_gain * vx + self.integ)
+        Lx_star = -M * H * vy - sigma * 0.5 * M * H * cfg.step_width * w * S / (1.0 + C)
+        ux = x_e - (Ly_star - C * Ly_e) / (MHw * S)
+        uy = y_e + (Lx_star - C * Lx_e) / (MHw * S)
+        ux = float(np.clip(ux, -cfg.max_step_x, cfg.max_step_x))
+        lo, hi = cfg.step_y_range
+        uy = -sigma * float(np.clip(abs(uy), lo, hi)) if np.sign(uy) == -sigma else -sigma * lo
+
+        # --- 3.6 swing trajectory ----------------------------------------------------------------------------------
+        if self.d0 is None:
+            self.d0 = (Rh.T @ (p_sw - p_st))[:2]
+        beta = 0.5 * (1.0 - np.cos(np.pi * min(s / cfg.swing_land, 1.0)))
+        d = (1.0 - beta) * self.d0 + beta * np.array([ux, uy])
+        p_sw_star = p_st + Rh @ np.array([d[0], d[1], 0.0])
+        p_sw_star[2] = p_st[2] + cfg.swing_apex * np.sin(np.pi * min(s, 1.0)) - 0.01 * s
+        R_sw_star = _rotz(self.psi_star + 0.5 * wz * T)
+
+        # --- 3.8-3.9 torso target and IK ------------------------------------------------------------------------
+        base = np.array([data.qpos[0], data.qpos[1], p_st[2] + cfg.torso_height])
+        base_quat = np.array([np.cos(self.psi_star / 2), 0.0, 0.0, np.sin(self.psi_star / 2)])
+        R_st = data.site_xmat[self.idx.foot_sites[self.stance]].reshape(3, 3).copy()
+        targets_pose = [None, None]
+        targets_pose[self.stance] = (p_st, R_st)
+        targets_pose[swing] = (p_sw_star, R_sw_star)
+        q_leg, ik_err = self._ik(data, base, base_quat, targets_pose)
+
+        # --- 3.10 feed-forward folded into targets ---------------------------------------------------------------
+        tau = np.zeros(20)
+        alpha = min(1.0, s / cfg.knee_ff_ramp)
+        knee_g = [self._knee_gravity(data, k) for k in (0, 1)]
+        st_off, sw_off = 6 * self.stance, 6 * swing
+        tau[st_off + 3] += alpha * knee_g[self.stance]
+        if s < cfg.knee_ff_ramp:
+            tau[sw_off + 3] += (1.0 - alpha) * knee_g[swing]
+        tau[st_off + 0] += -sigma * cfg.hip_roll_support * alpha
+        w_torso = data.xmat[self.idx.torso].reshape(3, 3) @ data.qvel[3:6]
+        for j in (0, 2):  # stance hip_roll, hip_pitch
+            name = ACTUATED_JOINTS[st_off + j]
+            tau[st_off + j] += cfg.torso_damping * float(w_torso @ data.xaxis[self.jid[name]])
+
+        targets = self.q_nom.copy()
+        targets[0:12] = q_leg
+        # --- 3.11 arms: counter-swing against the opposite leg --------------------------------------------------
+        qj = data.qpos[self.idx.act_qpos]
+        dev_l = qj[2] - self.q_nom[2]
+        dev_r = qj[8] - self.q_nom[8]
+        g, lim = cfg.arm_swing_gain, cfg.arm_swing_limit
+        targets[self.slot["left_shoulder_pitch"]] += float(np.clip(-g * dev_r, -lim, lim))
+        targets[self.slot["right_shoulder_pitch"]] += float(np.clip(-g * dev_l, -lim, lim))
+        targets = targets + tau / self.kp
+        targets = np.clip(targets, self.lo, self.hi)
+        info = {"phase": s, "stance": self.stance, "foothold": (ux, uy), "ik_error": ik_err,
+                "integrator": self.integ, "psi_star": self.psi_star, "swing_target": p_sw_star}
+        return targets, info
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _knee_gravity(self, data, side: int) -> float:
+        """Knee component of J_pᵀ·(0, 0, -M·g) at the current state, tarsus folded, clipped (§3.10)."""
+        jacp = np.zeros((3, self.model.nv))
+        mujoco.mj_jacSite(self.model, data, jacp, None, self.idx.foot_sites[side])
+        dk = self.leg_dofs[side][3]
+        col = jacp[:, dk] - jacp[:, self.tarsus_dof[side]]
+        tau = float(col @ np.array([0.0, 0.0, -self.mass * G]))
+        return float(np.clip(tau, -self.cfg.knee_ff_limit, self.cfg.knee_ff_limit))
+
+    def _ik(self, data, base_pos, base_quat, targets_pose):
+        """Per-leg DLS IK on the scratch data; returns (12,) leg targets in slot order and the final error norm."""
+        cfg, m, sd = self.cfg, self.model, self.scratch
+        sd.qpos[:] = data.qpos
+        sd.qpos[0:3] = base_pos
+        sd.qpos[3:7] = base_quat
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        done = [False, False]
+        err_norm = [0.0, 0.0]
+        for _ in range(cfg.ik_iterations):
+            for k in (0, 1):
+                sd.qpos[self.tarsus_qpos[k]] = TARSUS_C0 * (1 if k == 0 else -1) - sd.qpos[self.leg_qpos[k][3]]
+            mujoco.mj_kinematics(m, sd)
+            mujoco.mj_comPos(m, sd)
+            for k in (0, 1):
+                if done[k]:
+                    continue
+                p_t, R_t = targets_pose[k]
+                site = self.idx.foot_sites[k]
+                p = sd.site_xpos[site]
+                R = sd.site_xmat[site].reshape(3, 3)
+                e_p = p_t - p
+                # ½·Σ_k r_k × r*_k = ½·vee(R*·Rᵀ − R·R*ᵀ)
+                Sk = R_t @ R.T - R @ R_t.T
+                e_R = 0.5 * np.array([Sk[2, 1], Sk[0, 2], Sk[1, 0]])
+                e = np.concatenate([e_p, 0.5 * e_R])
+                err_norm[k] = float(np.linalg.norm(e))
+                if err_norm[k] < cfg.ik_tolerance:
+                    done[k] = True
+                    continue
+                mujoco.mj_jacSite(m, sd, jacp, jacr, site)
+                dofs = self.leg_dofs[k]
+                J = np.vstack([jacp[:, dofs], 0.5 * jacr[:, dofs]])
+                td = self.tarsus_dof[k]
+                J[:, 3] -= np.concatenate([jacp[:, td], 0.5 * jacr[:, td]])
+                dq = J.T @ np.linalg.solve(J @ J.T + cfg.ik_damping * np.eye(6), e)
+                sd.qpos[self.leg_qpos[k]] += np.clip(dq, -cfg.ik_step_clip, cfg.ik_step_clip)
+            if all(done):
+                break
+        q = np.concatenate([sd.qpos[self.leg_qpos[0]], sd.qpos[self.leg_qpos[1]]])
+        return q, max(err_norm)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _rotz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
