@@ -15,6 +15,8 @@ $(STAMP): environment/requirements.txt pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r environment/requirements.txt
 	$(PY) -m pip install --quiet --no-deps -e .
+	# mediapy looks for `ffmpeg` on PATH: expose the binary that imageio-ffmpeg ships
+	ln -sf "$$($(PY) -c 'import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())')" $(VENV)/bin/ffmpeg
 	touch $(STAMP)
 
 venv: $(STAMP)

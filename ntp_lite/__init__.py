@@ -34,6 +34,18 @@ _EXPORTS.update({name: "ntp_lite.dataset" for name in (
     "OBS_DIM", "ACTION_DIM", "FPS", "OBS_FIELDS", "OBS_NAMES", "ACTION_NAMES", "JOINT_NAMES", "TASKS", "Episode",
     "DatasetError", "TrajectoryDataset", "GenerateResult", "generate", "finalize", "write_dataset", "open_dataset",
     "combined_stats")})
+_EXPORTS.update({name: "ntp_lite.pinocchio_io" for name in (
+    "load_pinocchio", "mujoco_to_pinocchio_q", "pinocchio_to_mujoco_q", "mujoco_to_pinocchio_v")})
+_EXPORTS.update({"joint_table": "ntp_lite.robot", "stand": "ntp_lite.sim"})
+_EXPORTS.update({name: "ntp_lite.motion" for name in (
+    "MotionClip", "MotionError", "GaitConfig", "VideoNoiseConfig", "synthesize_gait", "load_deepmimic", "load_bvh",
+    "load_amass", "load_phalp", "emulate_video")})
+_EXPORTS.update({name: "ntp_lite.retarget" for name in (
+    "Retargeter", "RetargetConfig", "RetargetRunConfig", "RetargetError", "scale_targets")})
+_EXPORTS.update({"ModelConfig": "ntp_lite.model", "NTPTransformer": "ntp_lite.model",
+                 "EpisodeWindows": "ntp_lite.tokens", "Normalizer": "ntp_lite.tokens",
+                 "StudentPolicy": "ntp_lite.policy", "load_checkpoint": "ntp_lite.policy",
+                 "TrainConfig": "ntp_lite.train", "train": "ntp_lite.train"})
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
@@ -60,3 +72,4 @@ def _register_envs() -> None:
 
 
 _register_envs()
+

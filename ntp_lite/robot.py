@@ -78,7 +78,8 @@ _BODIES_L = {
     "tarsus": (2.002, (0.0436, 0.0042, -0.0875), (0.01779, 0.02974, 0.01353, -0.00087, 0.01358, 0.00106)),
     "toe_pitch_link": (0.044, (-0.0001, 0.0, -0.0001), (8e-6, 5e-6, 4e-6, 0.0, 0.0, 0.0)),
     "foot": (0.531, (-0.0070, -0.0002, -0.0358), (0.00054, 0.00187, 0.00191, 0.0, -0.00002, 0.0)),
-    "shoulder_roll_link": (0.535, (-0.0234, -0.0032, -0.0006), (0.00030, 0.00075, 0.00070, -0.00004, -0.00001, 0.00001)),
+    "shoulder_roll_link": (0.535, (-0.0234, -0.0032, -0.0006),
+                           (0.00030, 0.00075, 0.00070, -0.00004, -0.00001, 0.00001)),
     "upper_arm": (1.440, (-0.0068, 0.0850, -0.0448), (0.00670, 0.00479, 0.00313, 0.00033, -0.00045, 0.00260)),
     "shoulder_yaw_link": (1.065, (-0.0125, 0.0218, -0.1113), (0.00689, 0.00674, 0.00101, 0.00014, -0.00067, 0.00126)),
     "forearm": (0.551, (0.0713, 0.0003, -0.0831), (0.00559, 0.00965, 0.00424, -0.00008, 0.00460, 0.00010)),
@@ -141,13 +142,15 @@ class RobotConfig:
             raise ConfigError(f"RobotConfig.leg_scale: {self.leg_scale!r} is outside [0.8, 1.2] (must be positive)")
         tc, dr = self.floor_solref
         if not (tc > 0 and dr > 0):
-            raise ConfigError(f"RobotConfig.floor_solref: {self.floor_solref!r}; expected positive (timeconst, dampratio)")
+            raise ConfigError(f"RobotConfig.floor_solref: {self.floor_solref!r}; "
+                              "expected positive (timeconst, dampratio)")
         if tc < 2 * self.timestep:
             raise ConfigError(f"RobotConfig.floor_solref: time constant {tc} < 2*timestep {2 * self.timestep}")
         if self.floor_solimp is not None and len(self.floor_solimp) != 5:
             raise ConfigError(f"RobotConfig.floor_solimp: expected 5 numbers, got {self.floor_solimp!r}")
         if any(f < 0 for f in self.floor_friction) or len(self.floor_friction) != 3:
-            raise ConfigError(f"RobotConfig.floor_friction: expected 3 non-negative numbers, got {self.floor_friction!r}")
+            raise ConfigError(f"RobotConfig.floor_friction: expected 3 non-negative numbers, "
+                              f"got {self.floor_friction!r}")
         if not (0 < self.timestep <= 0.002):
             raise ConfigError(f"RobotConfig.timestep: {self.timestep!r}; expected (0, 0.002] s")
         if self.iterations < 1:
@@ -213,14 +216,21 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     s.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
     s.option.iterations = cfg.iterations
     s.option.gravity = [0.0, 0.0, -9.81]
+    s.visual.quality.shadowsize = 1024  # the 4096 default costs ~0.4 s per frame on a CPU renderer
 
-    floor = s.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05])
+    # visuals only: a sky and a checker floor so videos show motion
+    s.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                  rgb1=[0.55, 0.7, 0.9], rgb2=[0.1, 0.12, 0.15], width=64, height=64)
+    s.add_texture(name="checker", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                  rgb1=[0.75, 0.75, 0.75], rgb2=[0.6, 0.6, 0.62], width=256, height=256)
+    s.add_material(name="floor", textures=["", "checker"], texrepeat=[8, 8])
+    floor = s.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],
+                                 material="floor")
     floor.contype, floor.conaffinity, floor.priority = 1, 0, 1
     floor.friction = list(cfg.floor_friction)
     floor.solref = list(cfg.floor_solref)
     if cfg.floor_solimp is not None:
         floor.solimp = list(cfg.floor_solimp)
-    floor.rgba = [0.8, 0.8, 0.8, 1]
     s.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
 
     torso = s.worldbody.add_body(name=TORSO_BODY, pos=[0, 0, 1.0])

@@ -35,7 +35,8 @@ class CommandRange:
     """Clipped-normal command sampling: value = clip(N(mean, std), lo, hi), per axis (vx, vy, yaw rate)."""
 
     # teacher defaults: the paper's RL box vx [0, 1.0], vy [-0.5, 0.5], yaw [-0.5, 0.5], narrowed to where the
-    # teacher follows: vx <= 0.85 (it falls at 1.0), |vy| <= 0.15 (feet cross beyond), see data_cards/teacher_rollouts.md
+    # teacher follows: vx <= 0.85 (it falls at 1.0), |vy| <= 0.15 (feet cross beyond);
+    # see data_cards/teacher_rollouts.md
     mean: tuple[float, float, float] = (0.45, 0.0, 0.0)
     std: tuple[float, float, float] = (0.3, 0.08, 0.25)
     lo: tuple[float, float, float] = (0.0, -0.15, -0.5)
@@ -45,6 +46,18 @@ class CommandRange:
     fast_speed: float = 0.3
     backward_fraction: float = 0.0  # share of episodes drawn from U(backward_lo, 0) in vx instead
     backward_lo: float = -0.5
+
+    def __post_init__(self):
+        for name in ("mean", "std", "lo", "hi"):
+            v = getattr(self, name)
+            if len(v) != 3 or not np.all(np.isfinite(v)):
+                raise ConfigError(f"CommandRange.{name}: expected 3 finite numbers (vx, vy, yaw), got {v!r}")
+        if np.any(np.asarray(self.std) < 0):
+            raise ConfigError(f"CommandRange.std: {self.std!r}; expected >= 0")
+        if np.any(np.asarray(self.lo) > np.asarray(self.hi)):
+            raise ConfigError(f"CommandRange.lo/hi: lo {self.lo!r} exceeds hi {self.hi!r}")
+        if not (0.0 <= self.backward_fraction <= 1.0):
+            raise ConfigError(f"CommandRange.backward_fraction: {self.backward_fraction!r}; expected [0, 1]")
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         c = np.clip(rng.normal(self.mean, self.std), self.lo, self.hi)
@@ -88,6 +101,15 @@ class RolloutConfig:
             raise ConfigError(f"RolloutConfig.push_probability: {self.push_probability!r}; expected [0, 1]")
         if self.warmup < 0 or self.warmup >= self.env.episode_seconds:
             raise ConfigError(f"RolloutConfig.warmup: {self.warmup!r}; expected [0, episode_seconds)")
+        if self.shard_size < 1:
+            raise ConfigError(f"RolloutConfig.shard_size: {self.shard_size!r}; expected >= 1")
+        if self.command_changes < 0:
+            raise ConfigError(f"RolloutConfig.command_changes: {self.command_changes!r}; expected >= 0")
+        for name in ("torso_height_range", "swing_apex_range", "floor_timeconst_range", "floor_dampratio_range",
+                     "push_force", "push_window"):
+            lo, hi = getattr(self, name)
+            if not (0 <= lo <= hi):
+                raise ConfigError(f"RolloutConfig.{name}: {(lo, hi)!r}; expected 0 <= lo <= hi")
         if self.fixed_command is not None and (len(self.fixed_command) != 3
                                                or not np.all(np.isfinite(self.fixed_command))):
             raise ConfigError(f"RolloutConfig.fixed_command: {self.fixed_command!r}; expected 3 finite numbers")
@@ -98,7 +120,8 @@ class RolloutConfig:
         if source == "model_based":
             # wider commands incl. backward walking; the controller family is validated to vx [-0.5, 0.8],
             # |vy| <= 0.15, |yaw| <= 0.5 (teacher.md §9), so the paper's [-1, 1] box is narrowed to that
-            cmds = CommandRange(mean=(0.3, 0.0, 0.0), std=(0.3, 0.08, 0.25), lo=(-0.5, -0.15, -0.5),
+            # the normal is clipped at 0 in vx; 30 % of episodes instead draw vx ~ U(-0.5, 0) (teacher.md §9)
+            cmds = CommandRange(mean=(0.3, 0.0, 0.0), std=(0.3, 0.08, 0.25), lo=(0.0, -0.15, -0.5),
                                 hi=(0.8, 0.15, 0.5), backward_fraction=0.3)
             return dataclasses.replace(base, source=source, commands=cmds, randomize=True,
                                        episodes=max(1, base.episodes // 2))
@@ -137,16 +160,16 @@ class EpisodeResult:
 
 def _draw_episode(cfg: RolloutConfig, seed: int) -> dict:
     """Every random draw of one episode, from its seed alone."""
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng([seed, SOURCES.index(cfg.source)])  # sources never share draws
     dur = cfg.env.episode_seconds
     if cfg.fixed_command is not None:
-        schedule = [(0.0, [0.0, 0.0, 0.0]), (cfg.warmup, list(map(float, cfg.fixed_command)))]
+        schedule = [[0.0, 0.0, 0.0, 0.0], [cfg.warmup, *map(float, cfg.fixed_command)]]
     else:
-        schedule = [(0.0, [0.0, 0.0, 0.0]), (cfg.warmup, cfg.commands.sample(rng).tolist())]
+        schedule = [[0.0, 0.0, 0.0, 0.0], [cfg.warmup, *cfg.commands.sample(rng).tolist()]]
         if cfg.command_changes:
             times = np.sort(rng.uniform(cfg.warmup + 1.0, dur, size=cfg.command_changes))
-            schedule += [(float(t), cfg.commands.sample(rng).tolist()) for t in times]
-    draws = {"schedule": schedule}
+            schedule += [[float(t), *cfg.commands.sample(rng).tolist()] for t in times]
+    draws = {"schedule": schedule}  # rows (t [s], vx, vy, yaw rate), the raw command before smoothing
     if rng.random() < cfg.push_probability:
         ang = rng.uniform(-np.pi, np.pi)
         f = rng.uniform(*cfg.push_force)
@@ -174,7 +197,7 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     tcfg = dataclasses.replace(cfg.teacher, **draws.get("teacher", {}))
     teacher = Teacher(model, tcfg)
     schedule = draws["schedule"]
-    obs, info = env.reset(seed=int(seed % 2**31), options={"command": schedule[0][1]})
+    obs, info = env.reset(seed=int(seed % 2**31), options={"command": schedule[0][1:]})
     teacher.reset(env.data)
     n = cfg.env.max_steps
     obs_l, act_l, pos_l, vel_l, yaw_l, cmd_l, u_l, st_l, frames = [], [], [], [], [], [], [], [], []
@@ -184,7 +207,7 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     for k in range(n):
         t = k * cfg.env.control_dt
         while seg < len(schedule) and t >= schedule[seg][0] - 1e-9:
-            env.set_command(schedule[seg][1])
+            env.set_command(schedule[seg][1:])
             seg += 1
         if push is not None and abs(t - push["time"]) < cfg.env.control_dt / 2:
             env.push(push["force"], push["duration"])
@@ -210,7 +233,7 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     actions = np.asarray(act_l, np.float32) if complete else np.zeros((T, ACTION_DIM), np.float32)
     meta = {
         "origin": "teacher:alip" if complete else f"model_based:{'randomized' if cfg.randomize else 'default'}",
-        "seed": int(seed), "command_schedule": schedule, "fell": fell, "fall_time_s": fall_time,
+        "seed": int(seed), "command_schedule": schedule, "licence": "MIT", "fell": fell, "fall_time_s": fall_time,
         "push": push, "randomization": {k: v for k, v in draws.items() if k not in ("schedule", "push")},
         "generator_config_hash": config_hash(cfg, draws),
     }
@@ -310,6 +333,8 @@ def _parse_shard(text: str) -> tuple[int, int]:
         i, n = (int(v) for v in text.split("/"))
     except ValueError:
         raise ConfigError(f"--shard: expected i/n, got {text!r}") from None
+    if not 0 <= i < n:
+        raise ConfigError(f"--shard: expected i/n with 0 <= i < n, got {text!r}")
     return i, n
 
 

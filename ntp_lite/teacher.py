@@ -82,7 +82,7 @@ class TeacherConfig:
 
 
 class Teacher:
-    """``Teacher(model, config)``; ``reset(data)`` at the start of an episode; ``act(data, command) -> (targets, info)``."""
+    """``Teacher(model, config)``; ``reset(data)`` per episode; ``act(data, command) -> (targets, info)``."""
 
     def __init__(self, model: mujoco.MjModel, config: TeacherConfig | None = None):
         self.model, self.cfg = model, config or TeacherConfig.default()

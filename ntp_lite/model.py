@@ -1,0 +1,356 @@
+"""The causal transformer that models sensorimotor trajectories by next-token prediction (paper §3).
+
+One readable file in the spirit of nanoGPT. A step ``t`` of a trajectory is the pair ``(o_t, ā_t)``: the observation
+and the action that was sent just *before* it (``ā_t = a_{t-1}``; paper eq. 4 writes it ``a_t``). When ``ā_t`` is
+missing (action-free data, or the first step of an episode) the learned mask token ``[M] ∈ R^n`` takes its place.
+
+    input  BatchNorm(o), BatchNorm(ā)  ->  [M] where ā is missing
+    tokens concat:   one token per step   h0_t = W [o_t, ā_t] + p_t            (paper eqs. 4-5)
+           separate: two tokens per step  h0_{2t} = W_o o_t + p_{2t},  h0_{2t+1} = W_a ā_t + p_{2t+1}
+    blocks pre-LayerNorm, causal multi-head self-attention + ReLU MLP            (paper eqs. 6-8)
+    output a linear projection to m + n values per token                         (paper eqs. 9-11)
+
+Which output predicts what is the business of :mod:`ntp_lite.tokens`; the model just maps tokens to predictions,
+and its loss is the masked mean squared error of paper eq. 3.
+
+Padding: windows at an episode start are left-padded (``valid`` False). Padded tokens are never attended to, and
+positions are counted from the first valid token, so a padded window gives exactly the outputs of the shorter,
+unpadded one; this is what lets the policy's KV cache start every episode at position 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ntp_lite.config import ConfigError
+
+OBS_DIM = 49  # m: observation size (SPEC §5); the dataset module defines the same numbers
+ACTION_DIM = 20  # n: action size
+TOKEN_LAYOUTS = ("concat", "separate")
+ALIGNMENTS = ("aligned", "nonaligned")
+LOSSES = ("state_action", "action_only")
+#: the paper's three model sizes (§5, "Model size"): name -> (d_model, n_head, n_layer)
+SIZES: dict[str, tuple[int, int, int]] = {"small": (144, 3, 4), "medium": (192, 4, 4), "large": (384, 12, 6)}
+PAPER_PARAMS = {"small": "1M", "medium": "2M", "large": "8M"}
+
+
+class ModelError(ValueError):
+    """Model inputs do not fit the model (wrong dimensions, wrong checkpoint); the message says what and where."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture and modelling variant. Every field is part of the checkpoint."""
+
+    obs_dim: int = OBS_DIM  # m
+    action_dim: int = ACTION_DIM  # n
+    d_model: int = 192  # embedding width; with n_head sets the compute per token (~12 d^2 params per layer)
+    n_layer: int = 4
+    n_head: int = 4  # d_model must divide into heads
+    context: int = 16  # K: steps per window (16 in the paper; 32 and 48 in its context study)
+    mlp_ratio: int = 4  # hidden width of the ReLU MLP, in units of d_model
+    dropout: float = 0.0  # the paper's small models train well without it
+    token_layout: str = "concat"  # "concat": one token per step (paper default); "separate": two, twice as long
+    alignment: str = "aligned"  # "aligned": predict the next token of the same modality; "nonaligned": next token
+    loss: str = "state_action"  # "state_action" (paper) or "action_only" (behaviour cloning baseline)
+    bn_momentum: float = 0.1  # input BatchNorm running-statistics momentum
+
+    def __post_init__(self) -> None:
+        for name in ("obs_dim", "action_dim", "d_model", "n_layer", "n_head", "context", "mlp_ratio"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"ModelConfig.{name}: expected a positive int, got {v!r}")
+        if self.d_model % self.n_head:
+            raise ConfigError(f"ModelConfig.d_model: {self.d_model} is not divisible by n_head={self.n_head}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"ModelConfig.dropout: expected 0 <= dropout < 1, got {self.dropout!r}")
+        if not 0.0 < self.bn_momentum <= 1.0:
+            raise ConfigError(f"ModelConfig.bn_momentum: expected (0, 1], got {self.bn_momentum!r}")
+        for name, allowed in (("token_layout", TOKEN_LAYOUTS), ("alignment", ALIGNMENTS), ("loss", LOSSES)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"ModelConfig.{name}: unknown variant {getattr(self, name)!r}; "
+                                  f"expected one of {allowed}")
+        if self.alignment == "nonaligned" and self.token_layout != "separate":
+            raise ConfigError("ModelConfig.alignment: 'nonaligned' needs token_layout='separate' (with one "
+                              "token per step the next token is always the same modality)")
+        if self.alignment == "nonaligned" and self.context < 2:
+            raise ConfigError(f"ModelConfig.context: nonaligned prediction needs context >= 2, got {self.context}")
+
+    # presets ---------------------------------------------------------------------------------------------------
+    @classmethod
+    def default(cls) -> ModelConfig:
+        """The paper's model: d 192, 4 layers, 4 heads, context 16, concatenated aligned tokens."""
+        return cls()
+
+    @classmethod
+    def paper(cls) -> ModelConfig:
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> ModelConfig:
+        """About 30 thousand parameters: for tests and notebooks under ``NTP_LITE_TINY=1``."""
+        return cls(d_model=32, n_layer=2, n_head=2, context=8)
+
+    @classmethod
+    def sized(cls, size: str, **overrides) -> ModelConfig:
+        """One of the paper's sizes, ``small`` / ``medium`` / ``large`` (paper: 1M / 2M / 8M parameters)."""
+        if size not in SIZES:
+            raise ConfigError(f"ModelConfig size: unknown size {size!r}; expected one of {tuple(SIZES)}")
+        d, h, l = SIZES[size]
+        return cls(**{"d_model": d, "n_head": h, "n_layer": l, **overrides})
+
+    @classmethod
+    def small(cls) -> ModelConfig:
+        return cls.sized("small")
+
+    @classmethod
+    def medium(cls) -> ModelConfig:
+        return cls.sized("medium")
+
+    @classmethod
+    def large(cls) -> ModelConfig:
+        return cls.sized("large")
+
+    def replace(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    # derived ---------------------------------------------------------------------------------------------------
+    @property
+    def tokens_per_step(self) -> int:
+        return 1 if self.token_layout == "concat" else 2
+
+    @property
+    def n_positions(self) -> int:
+        return self.context * self.tokens_per_step
+
+    @property
+    def token_dim(self) -> int:
+        return self.obs_dim + self.action_dim
+
+
+# ---------------------------------------------------------------------------------------------------------------
+class MaskedBatchNorm(nn.Module):
+    """BatchNorm over the feature axis that takes its batch statistics from selected rows only.
+
+    Padding and missing actions must not move the statistics, so ``mask`` picks the rows that are real data.
+    Under ``torch.distributed`` the sums are all-reduced (a synchronised BatchNorm), so a data-parallel run
+    normalises exactly as one process with the whole batch would.
+    """
+
+    def __init__(self, n: int, momentum: float = 0.1, eps: float = 1e-5):
+        super().__init__()
+        self.momentum, self.eps = momentum, eps
+        self.weight = nn.Parameter(torch.ones(n))
+        self.bias = nn.Parameter(torch.zeros(n))
+        self.register_buffer("running_mean", torch.zeros(n))
+        self.register_buffer("running_var", torch.ones(n))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:  # x (..., n), mask (...) bool
+        if self.training:
+            w = mask.to(x.dtype).unsqueeze(-1)
+            sums = torch.cat([(x * w).flatten(0, -2).sum(0), (x * x * w).flatten(0, -2).sum(0), w.sum().view(1)])
+            if torch.distributed.is_available() and torch.distributed.is_initialized():
+                sums = sums.detach().clone()  # inputs are data (no gradient flows into the statistics)
+                torch.distributed.all_reduce(sums)
+            n = x.shape[-1]
+            count = float(sums[-1].item())
+            if count >= 2:
+                mean = sums[:n] / count
+                var = (sums[n:2 * n] / count - mean * mean).clamp_min(0.0)
+                with torch.no_grad():
+                    unbiased = var * (count / (count - 1))
+                    self.running_mean.lerp_(mean.detach(), self.momentum)
+                    self.running_var.lerp_(unbiased.detach(), self.momentum)
+                return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
+        return (x - self.running_mean) * torch.rsqrt(self.running_var + self.eps) * self.weight + self.bias
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.n_head, self.dropout = cfg.n_head, cfg.dropout
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.proj = nn.Linear(cfg.d_model, cfg.d_model)
+        self.resid_drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, attend: torch.Tensor, kv: tuple | None = None) -> torch.Tensor:
+        """x (B, T, d); attend (B, 1, T, S) bool, True = may attend. With ``kv = (k_cache, v_cache, start)`` the
+        new keys/values are written into the cache at ``start`` and the queries attend over ``cache[:start+T]``."""
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).view(B, T, 3, self.n_head, C // self.n_head).permute(2, 0, 3, 1, 4)  # (B, H, T, hd)
+        if kv is not None:
+            k_cache, v_cache, start = kv
+            k_cache[:, :, start:start + T] = k
+            v_cache[:, :, start:start + T] = v
+            k, v = k_cache[:, :, :start + T], v_cache[:, :, :start + T]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attend,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block (paper eqs. 6-8)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.d_model)
+        self.attn = CausalSelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.d_model)
+        self.mlp = nn.Sequential(nn.Linear(cfg.d_model, cfg.mlp_ratio * cfg.d_model), nn.ReLU(),
+                                 nn.Linear(cfg.mlp_ratio * cfg.d_model, cfg.d_model), nn.Dropout(cfg.dropout))
+
+    def forward(self, x: torch.Tensor, attend: torch.Tensor, kv: tuple | None = None) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x), attend, kv)
+        return x + self.mlp(self.ln_2(x))
+
+
+class NTPTransformer(nn.Module):
+    """Causal transformer over trajectory tokens. ``forward(obs, prev_action, prev_has, valid) -> pred``."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        m, n, d = cfg.obs_dim, cfg.action_dim, cfg.d_model
+        self.bn_obs = MaskedBatchNorm(m, cfg.bn_momentum)
+        self.bn_act = MaskedBatchNorm(n, cfg.bn_momentum)
+        self.mask_token = nn.Parameter(torch.randn(n))  # [M]: a random vector, learned end to end (paper §3)
+        if cfg.token_layout == "concat":
+            self.proj_in = nn.Linear(m + n, d)  # W in R^{d x (m+n)} (paper eq. 5)
+        else:
+            self.proj_obs = nn.Linear(m, d)
+            self.proj_act = nn.Linear(n, d)
+        self.pos_emb = nn.Embedding(cfg.n_positions, d)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Linear(d, m + n)  # W_hat in R^{(m+n) x d} (paper eq. 9)
+        self.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, std=0.02)
+            nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, std=0.02)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    # --- building blocks shared by training (forward) and the policy's cached inference ----------------------
+    def check_inputs(self, obs: torch.Tensor, prev_action: torch.Tensor) -> None:
+        m, n = self.cfg.obs_dim, self.cfg.action_dim
+        if obs.shape[-1] != m or prev_action.shape[-1] != n:
+            raise ModelError(f"model inputs: expected observation dim {m} and action dim {n}, got "
+                             f"{obs.shape[-1]} and {prev_action.shape[-1]}")
+        if obs.shape[-2] > self.cfg.context:
+            raise ModelError(f"model inputs: window of {obs.shape[-2]} steps exceeds context {self.cfg.context}")
+
+    def embed(self, obs, prev_action, prev_has, valid):
+        """Step inputs -> token embeddings without positions, and per-token validity.
+
+        obs (B, T, m), prev_action (B, T, n) normalised, prev_has (B, T) bool, valid (B, T) bool
+        -> x (B, L, d), token_valid (B, L) with L = T (concat) or 2T (separate, order o_0, ā_0, o_1, ā_1, ...)."""
+        o = self.bn_obs(obs, valid)
+        a = self.bn_act(prev_action, prev_has & valid)
+        a = torch.where(prev_has.unsqueeze(-1), a, self.mask_token.to(a.dtype))  # [M] where ā is missing
+        if self.cfg.token_layout == "concat":
+            return self.proj_in(torch.cat([o, a], dim=-1)), valid
+        B, T, _ = obs.shape
+        x = torch.stack([self.proj_obs(o), self.proj_act(a)], dim=2).reshape(B, 2 * T, -1)
+        return x, valid.repeat_interleave(2, dim=1)
+
+    @staticmethod
+    def positions(token_valid: torch.Tensor) -> torch.Tensor:
+        """Position of each token counted from the first valid one (B, L) long; padding gets 0."""
+        return (torch.cumsum(token_valid.long(), dim=1) - 1).clamp_min(0)
+
+    @staticmethod
+    def attend_mask(token_valid: torch.Tensor, n_new: int | None = None) -> torch.Tensor:
+        """(B, 1, T_new, S) bool: causal, never to padding, and always to itself (so no row is empty)."""
+        S = token_valid.shape[1]
+        T = S if n_new is None else n_new
+        q_idx = torch.arange(S - T, S, device=token_valid.device).view(T, 1)
+        k_idx = torch.arange(S, device=token_valid.device).view(1, S)
+        causal = k_idx <= q_idx  # (T, S)
+        return ((causal & token_valid[:, None, :]) | (k_idx == q_idx)).unsqueeze(1)
+
+    def run_blocks(self, x: torch.Tensor, attend: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
+        x = self.drop(x)
+        for i, block in enumerate(self.blocks):
+            x = block(x, attend, None if cache is None else (cache.k[i], cache.v[i], cache.length))
+        return self.head(self.ln_f(x))
+
+    def forward(self, obs, prev_action, prev_has, valid=None, targets=None, loss_mask=None):
+        """obs (B, T, m), prev_action (B, T, n), prev_has (B, T) bool, valid (B, T) bool (None = all valid)
+        -> pred (B, L, m+n), and the masked MSE against ``targets`` (B, L, m+n) when given (else None)."""
+        self.check_inputs(obs, prev_action)
+        if valid is None:
+            valid = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
+        x, token_valid = self.embed(obs, prev_action, prev_has, valid)
+        x = x + self.pos_emb(self.positions(token_valid))
+        pred = self.run_blocks(x, self.attend_mask(token_valid))
+        loss = None if targets is None else masked_mse(pred, targets, loss_mask)
+        return pred, loss
+
+
+@dataclass
+class KVCache:
+    """Keys and values of every layer for a batch of streams: k[i], v[i] are (B, H, capacity, hd)."""
+
+    k: list
+    v: list
+    length: int = 0
+
+    @classmethod
+    def empty(cls, model: NTPTransformer, batch: int, capacity: int, device=None, dtype=torch.float32) -> KVCache:
+        cfg = model.cfg
+        shape = (batch, cfg.n_head, capacity, cfg.d_model // cfg.n_head)
+        return cls([torch.zeros(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)],
+                   [torch.zeros(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)], 0)
+
+
+def masked_mse(pred: torch.Tensor, targets: torch.Tensor, loss_mask: torch.Tensor | None) -> torch.Tensor:
+    """Paper eq. 3 with masking: mean of (pred - target)^2 over the elements whose mask is 1.
+
+    Masked elements contribute exactly zero loss and zero gradient (they are selected away, not weighted by 0,
+    so a NaN or a huge value there cannot leak in)."""
+    if loss_mask is None:
+        return F.mse_loss(pred, targets)
+    m = loss_mask.bool()
+    diff = torch.where(m, pred - targets, torch.zeros((), dtype=pred.dtype, device=pred.device))
+    return diff.pow(2).sum() / m.sum().clamp_min(1)
+
+
+def parameter_count(cfg: ModelConfig) -> int:
+    return NTPTransformer(cfg).num_parameters()
+
+
+def size_table() -> list[dict]:
+    """The paper's three sizes with this kit's parameter counts (for the model card and notebook 05)."""
+    rows = []
+    for name, (d, h, l) in SIZES.items():
+        cfg = ModelConfig.sized(name)
+        rows.append({"size": name, "d_model": d, "n_head": h, "n_layer": l, "params": parameter_count(cfg),
+                     "paper_params": PAPER_PARAMS[name]})
+    return rows
+
+
+def flops_per_token(cfg: ModelConfig) -> float:
+    """Approximate forward FLOPs per token (2 per multiply-add): matmuls plus attention over the full context."""
+    d, L = cfg.d_model, cfg.n_layer
+    per_layer = 2 * (3 * d * d + d * d + 2 * cfg.mlp_ratio * d * d) + 2 * 2 * cfg.n_positions * d
+    return float(L * per_layer + 2 * d * (cfg.token_dim + cfg.token_dim))
+
+
+if __name__ == "__main__":  # python -m ntp_lite.model: the size presets and their parameter counts
+    for row in size_table():
+        print(f"{row['size']:>6}: d {row['d_model']:>3}, heads {row['n_head']:>2}, layers {row['n_layer']}: "
+              f"{row['params'] / 1e6:.2f}M parameters (paper: {row['paper_params']})")
+    print(f"  tiny: {parameter_count(ModelConfig.tiny()):,} parameters")
+    print(f"default: {parameter_count(ModelConfig.default()):,} parameters")

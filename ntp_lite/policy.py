@@ -1,0 +1,201 @@
+"""The trained transformer as a closed-loop policy, batched over many environments, with a KV cache.
+
+Each control step the policy appends step ``t = (o_t, ā_t)`` (the real observation and its own previous action,
+``[M]`` at an episode start), reads the predicted action ``a_t``, and discards the predicted observation
+(paper §3, "Model inference").
+
+The window and the cache. The model was trained on windows of at most K steps whose positions count from the
+window start. Once a window is full and slides, every cached key/value changes (the positions shift and, in
+layers above the first, the dropped step is no longer attended to), so a cache cannot simply be rolled. This
+policy keeps the cache *exact*: its output at every step equals a full recompute of the window it holds
+(``cache=False`` does that recompute, and the tests compare the two). While the window fills, each step appends
+one step to the cache. When it is full, the window advances by ``stride`` steps: the kept ``K - stride`` steps
+and the new one are recomputed in one pass into a fresh cache.
+
+- ``stride=1`` (default) is the paper's sliding window: every action sees the last K steps; once full, each
+  step costs one recompute of the window.
+- ``stride=K//2`` sees between ``K/2 + 1`` and ``K`` steps (all lengths the model was trained on) and costs
+  about two steps of compute per control step: faster, with a shorter average context.
+
+For the nonaligned separate layout the action ``a_t`` is the model's output at the *next* observation token,
+so the policy appends its own predicted ``ô_{t+1}`` for one extra pass and then forgets it; its window
+therefore holds at most K - 1 real steps.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ntp_lite.model import KVCache, ModelConfig, ModelError, NTPTransformer
+from ntp_lite.tokens import Normalizer
+
+CHECKPOINT_FORMAT = "ntp_lite.checkpoint/1"
+CHECKPOINT_META_KEY = "ntp_lite"  # the one safetensors metadata entry: JSON with config, stats, step, hash
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, foreign or incomplete; the message names the file and the field."""
+
+
+def read_safetensors(path: str | Path) -> tuple[dict, dict]:
+    """Tensors and the ``ntp_lite`` JSON metadata of a kit safetensors file."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            raw = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # safetensors raises its own error types for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({e})") from None
+    if CHECKPOINT_META_KEY not in raw:
+        raise CheckpointError(f"{path}: metadata field {CHECKPOINT_META_KEY!r} is missing (not an ntp_lite "
+                              f"checkpoint?)")
+    try:
+        meta = json.loads(raw[CHECKPOINT_META_KEY])
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: metadata field {CHECKPOINT_META_KEY!r} is not JSON ({e})") from None
+    return tensors, meta
+
+
+def load_checkpoint(path: str | Path, device="cpu") -> tuple[NTPTransformer, Normalizer, dict]:
+    """Model (in eval mode), normalisation statistics and metadata from ``model.safetensors``."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.safetensors"
+    state, meta = read_safetensors(path)
+    for key in ("model_config", "stats"):
+        if key not in meta:
+            raise CheckpointError(f"{path}: metadata field {key!r} is missing")
+    try:
+        cfg = ModelConfig(**meta["model_config"])
+    except TypeError as e:
+        raise CheckpointError(f"{path}: metadata field 'model_config' does not fit ModelConfig ({e})") from None
+    model = NTPTransformer(cfg)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: tensors do not match the model config (missing {missing[:3]}, "
+                              f"unexpected {unexpected[:3]})")
+    model.to(device).eval()
+    return model, Normalizer.from_stats(meta["stats"]), meta
+
+
+class StudentPolicy:
+    """``reset(n_envs)``, then ``act(obs (B, 49) float32) -> (B, 20) float32`` joint position targets [rad]."""
+
+    def __init__(self, model: NTPTransformer, normalizer: Normalizer, device="cpu", stride: int = 1,
+                 cache: bool = True):
+        self.model = model.to(device).eval()
+        self.cfg: ModelConfig = model.cfg
+        self.normalizer = normalizer
+        self.device = torch.device(device)
+        self.speculative = self.cfg.alignment == "nonaligned"
+        self.capacity = self.cfg.context - (1 if self.speculative else 0)  # real steps the window can hold
+        if not 1 <= stride <= self.capacity:
+            raise ModelError(f"policy stride: expected 1 <= stride <= {self.capacity}, got {stride}")
+        self.stride, self.use_cache = stride, cache
+        f = lambda a: torch.as_tensor(a, device=self.device)  # noqa: E731
+        self._o_mean, self._o_std = f(normalizer.obs_mean), f(normalizer.obs_std)
+        self._a_mean, self._a_std = f(normalizer.act_mean), f(normalizer.act_std)
+        self.n_envs = 0
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device="cpu", stride: int = 1, cache: bool = True) -> StudentPolicy:
+        model, normalizer, _ = load_checkpoint(path, device)
+        return cls(model, normalizer, device=device, stride=stride, cache=cache)
+
+    # --- episode bookkeeping ----------------------------------------------------------------------------------
+    def reset(self, n_envs: int) -> None:
+        """Start ``n_envs`` fresh episodes."""
+        cfg, B, dev = self.cfg, int(n_envs), self.device
+        self.n_envs = B
+        self.obs = torch.zeros(B, self.capacity, cfg.obs_dim, device=dev)  # normalised inputs of the window slots
+        self.prev_action = torch.zeros(B, self.capacity, cfg.action_dim, device=dev)
+        self.prev_has = torch.zeros(B, self.capacity, dtype=torch.bool, device=dev)
+        self.start = torch.zeros(B, dtype=torch.long, device=dev)  # first slot of each env's window
+        self.n_slots = 0  # slots filled (shared by all envs)
+        self.last_action = torch.zeros(B, cfg.action_dim, device=dev)  # normalised a_{t-1}
+        self.last_has = torch.zeros(B, dtype=torch.bool, device=dev)
+        tokens = self.capacity * self.cfg.tokens_per_step + (1 if self.speculative else 0)
+        self.cache = KVCache.empty(self.model, B, tokens, device=dev) if self.use_cache else None
+
+    def reset_envs(self, mask) -> None:
+        """Start new episodes in the envs where ``mask`` (B,) is true; the others carry on."""
+        m = torch.as_tensor(np.asarray(mask, dtype=bool), device=self.device)
+        self.start = torch.where(m, torch.full_like(self.start, self.n_slots), self.start)
+        self.last_has = self.last_has & ~m
+        self.last_action = torch.where(m[:, None], torch.zeros_like(self.last_action), self.last_action)
+
+    @property
+    def window_len(self) -> np.ndarray:
+        """Steps each env's current window holds (after the last ``act``)."""
+        return (self.n_slots - self.start).clamp_min(0).cpu().numpy()
+
+    # --- stepping ---------------------------------------------------------------------------------------------
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        if self.n_envs == 0:
+            self.reset(len(obs))
+        if obs.shape != (self.n_envs, self.cfg.obs_dim):
+            raise ModelError(f"policy.act: expected obs of shape ({self.n_envs}, {self.cfg.obs_dim}), "
+                             f"got {obs.shape}")
+        o = (torch.from_numpy(obs).to(self.device) - self._o_mean) / self._o_std
+        if self.n_slots == self.capacity:  # window full: advance by `stride` steps
+            keep = self.capacity - self.stride
+            for buf in (self.obs, self.prev_action, self.prev_has):
+                buf[:, :keep] = buf[:, self.stride:].clone()
+            self.start = (self.start - self.stride).clamp_min(0)
+            self.n_slots = keep
+            if self.cache is not None:
+                self.cache.length = 0
+        j = self.n_slots
+        self.obs[:, j], self.prev_action[:, j], self.prev_has[:, j] = o, self.last_action, self.last_has
+        self.n_slots = j + 1
+        a = self._cached_action(j) if self.cache is not None else self._recompute_action()
+        self.last_action, self.last_has = a, torch.ones_like(self.last_has)
+        return (a * self._a_std + self._a_mean).cpu().numpy().astype(np.float32)
+
+    def _slot_valid(self, n: int) -> torch.Tensor:
+        return torch.arange(n, device=self.device)[None, :] >= self.start[:, None]  # (B, n)
+
+    def _cached_action(self, j: int) -> torch.Tensor:
+        """Append the steps not yet in the cache (one, or the kept ones after a slide) and read a_t."""
+        model, tps, m = self.model, self.cfg.tokens_per_step, self.cfg.obs_dim
+        first = self.cache.length // tps  # first slot not in the cache
+        new = slice(first, j + 1)
+        valid = self._slot_valid(j + 1)
+        x, _ = model.embed(self.obs[:, new], self.prev_action[:, new], self.prev_has[:, new], valid[:, new])
+        token_valid = valid.repeat_interleave(tps, dim=1)
+        pos = model.positions(token_valid)[:, first * tps:]
+        pred = model.run_blocks(x + model.pos_emb(pos), model.attend_mask(token_valid, x.shape[1]), self.cache)
+        self.cache.length += x.shape[1]
+        if not self.speculative:
+            return pred[:, -1, m:]
+        # nonaligned: ô_{t+1} from the ā_t token, appended for one pass (not committed), predicts a_t
+        x_hat = model.proj_obs(model.bn_obs(pred[:, -1:, :m], valid[:, -1:]))
+        token_valid = torch.cat([token_valid, valid[:, -1:]], dim=1)
+        pos = model.positions(token_valid)[:, -1:]
+        pred = model.run_blocks(x_hat + model.pos_emb(pos), model.attend_mask(token_valid, 1), self.cache)
+        return pred[:, -1, m:]
+
+    def _recompute_action(self) -> torch.Tensor:
+        """The reference: a full forward pass over the window (no cache)."""
+        n, m = self.n_slots, self.cfg.obs_dim
+        obs, prev_action, prev_has = self.obs[:, :n], self.prev_action[:, :n], self.prev_has[:, :n]
+        valid = self._slot_valid(n)
+        if not self.speculative:
+            pred, _ = self.model(obs, prev_action, prev_has, valid)
+            return pred[:, -1, m:]
+        pred, _ = self.model(obs, prev_action, prev_has, valid)
+        o_hat = pred[:, -1:, :m]  # the ā_t token's output: ô_{t+1}
+        ones = torch.ones_like(valid[:, -1:])
+        pred, _ = self.model(torch.cat([obs, o_hat], 1), torch.cat([prev_action, prev_action[:, -1:]], 1),
+                             torch.cat([prev_has, ones], 1), torch.cat([valid, ones], 1))
+        return pred[:, -2, m:]  # output of the appended observation token

@@ -1,0 +1,1395 @@
+"""Human motion -> robot trajectories: scaling, per-frame IK, whole-trajectory optimisation, obs-only episodes.
+
+Design: ``shared/design/human_motion.md`` §6-7 (section numbers below refer to it), ``digit_model.md`` §5.3, §16.
+
+1. :func:`scale_targets`: GMR-style per-segment scaling of a :class:`~ntp_lite.motion.MotionClip` to the robot
+   (legs and root by s_leg from median bone lengths, lateral hip offset, torso / upper-arm / forearm factors,
+   ground at the toe-pitch height), resampled to 50 Hz (§6.3).
+2. :meth:`Retargeter.per_frame_ik`: damped least squares per frame, warm-started from the previous frame (§6.4).
+3. :meth:`Retargeter.optimize`: the paper's trajectory optimisation (§6.5), Gauss-Newton / Levenberg-Marquardt over
+   the stacked trajectory (q_t, qdot_t) with a banded normal matrix (``scipy.linalg.solveh_banded``):
+
+       min  sum_t sum_k w_k |FK_k(q_t) - p_k,t|^2  + orientation terms + foot contact terms
+            + lam_q |q_t - q_nom|^2 + lam_v |qdot_t|^2 + lam_a |qdot_t+1 - qdot_t|^2 / dt^2
+       s.t. q_t+1 = q_t (+) dt (qdot_t+1 + qdot_t) / 2        (trapezoidal integration, a weight-1e6 residual)
+            q_min <= q_t <= q_max, |qdot_t| <= qdot_max        (hinge penalties with a margin, then checked)
+
+   in **reduced coordinates** (floating base + the 20 actuated joints): Pinocchio's MJCF parser drops the
+   tarsus = c0 - knee equality, so :meth:`Retargeter.expand` writes the tarsus and Jacobians fold
+   J_knee <- J_knee - J_tarsus. Limits come from MuJoCo's ``jnt_range`` (``ntp_lite.pinocchio_io``).
+4. :func:`observations`: the SPEC §5 observation from the retargeted kinematics (§6.7), and :func:`run` /
+   :func:`run_cli` write obs-only episodes through ``ntp_lite.dataset.generate`` with the cost filter (§6.8).
+
+Keypoint error = distance between a robot point and its scaled human target, over the 10 tracked points (hips,
+ankles -> toe-pitch joints, shoulders, elbows, wrists -> hand sites) and valid frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ntp_lite.config import ConfigError, atomic_write_text, config_hash, for_preset, to_dict
+from ntp_lite.motion import KP, MotionClip, MotionError, repair_lr_swaps, resample
+from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
+
+#: Robot points tracked, with the human keypoint each follows (§6.2). Joint names = joint origins; others = sites.
+TRACKED: tuple[tuple[str, str], ...] = (
+    ("left_hip_pitch", "l_hip"),
+    ("right_hip_pitch", "r_hip"),
+    ("left_toe_pitch", "l_ankle"),
+    ("right_toe_pitch", "r_ankle"),
+    ("left_shoulder_roll", "l_shoulder"),
+    ("right_shoulder_roll", "r_shoulder"),
+    ("left_elbow", "l_elbow"),
+    ("right_elbow", "r_elbow"),
+    ("left_hand", "l_wrist"),
+    ("right_hand", "r_wrist"),
+)
+LEG_POINTS = (0, 1, 2, 3)
+ARM_POINTS = (4, 5, 6, 7, 8, 9)
+#: Joint velocity limits [rad/s] by joint type (§6.1; toes: kit choice 6).
+VELOCITY_LIMITS = {
+    "hip_roll": 4.58,
+    "hip_yaw": 7.33,
+    "hip_pitch": 8.51,
+    "knee": 8.51,
+    "toe_pitch": 6.0,
+    "toe_roll": 6.0,
+    "shoulder_roll": 4.58,
+    "shoulder_pitch": 4.58,
+    "shoulder_yaw": 7.33,
+    "elbow": 4.58,
+}
+SOURCES = ("synthetic", "deepmimic", "bvh", "amass", "phalp", "video")
+TOE_HEIGHT = 0.066  # toe-pitch joint above the sole [m]
+# Digit segment lengths (nominal; robot.py tables): hip-pitch -> shoulder-roll height, shoulder -> elbow -> hand.
+_DIGIT_LEG = 0.818
+_DIGIT_HIP_W = 0.200
+_DIGIT_SHOULDER_W = 0.240
+_DIGIT_TORSO = 0.518
+_DIGIT_UPPER_ARM = 0.380
+_DIGIT_FOREARM = 0.353
+_FOOT_CORNERS = np.array([[sx * 0.1175 - 0.0016, sy * 0.040, -0.066] for sx in (-1, 1) for sy in (-1, 1)])
+
+
+class RetargetError(RuntimeError):
+    """Retargeting failed for a clip (unreachable targets, no valid frames); names the clip and the reason."""
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    """Weights and solver settings (§6.2, §6.5; kit choices). Weights multiply squared residuals.
+
+    w_points: weights of the 10 :data:`TRACKED` points; w_torso_yaw / w_torso_tilt: torso heading and upright;
+    w_foot_yaw: foot heading from heel -> toe; w_foot_flat: stance foot flat; w_foot_swing: swing-foot roll/pitch
+    (towards flat); w_stance_height: stance sole on the ground; w_slip: stance-foot xy change between frames;
+    w_penetration: sole corners below z = 0; lam_q: joint posture; lam_v: joint velocity; lam_a: qdot
+    change / dt; w_integration: trapezoidal integration residual; w_limits / limit_margin [rad] / vel_margin
+    [rad/s]: hinge penalties inside the bounds; ik_iters: per-frame damped-least-squares iterations (all frames
+    at once, from the nominal pose); ik_damping; traj_iters: Levenberg-Marquardt iterations of the trajectory
+    optimisation, which stops early when the cost falls by less than the fraction traj_rtol; robust_loss
+    ("huber" / "cauchy") with robust_m [m] the scale on the point errors (0 = plain least squares);
+    video_robust_m / video_lam_a / video_fix_swaps: the same for clips whose source is ``video`` (robust loss,
+    stronger qdot smoothing, left/right label repair); max_root_speed [m/s]: slow clips down whose scaled pelvis
+    speed is higher (0 = off, time is not rescaled, as in the paper); mocap_max_error_m: MoCap filter (mean
+    keypoint error); video_max_error_m / video_max_cost: video filter caps (normalised cost, §6.8).
+    """
+
+    fps: float = 50.0
+    w_points: tuple[float, ...] = (50.0, 50.0, 100.0, 100.0, 2.0, 2.0, 5.0, 5.0, 5.0, 5.0)
+    w_torso_yaw: float = 20.0
+    w_torso_tilt: float = 5.0
+    w_foot_yaw: float = 20.0
+    w_foot_flat: float = 20.0
+    w_foot_swing: float = 1.0
+    w_stance_height: float = 20.0
+    w_slip: float = 200.0
+    w_penetration: float = 100.0
+    lam_q: float = 0.02
+    lam_v: float = 0.01
+    lam_a: float = 1e-5
+    w_integration: float = 1e6
+    w_limits: float = 1e4
+    limit_margin: float = 0.02
+    vel_margin: float = 0.3
+    ik_iters: int = 3
+    ik_damping: float = 1e-2
+    traj_iters: int = 5
+    traj_rtol: float = 0.01
+    robust_loss: str = "huber"
+    robust_m: float = 0.0
+    video_robust_m: float = 0.04
+    video_lam_a: float = 1e-3
+    video_fix_swaps: bool = True
+    max_root_speed: float = 0.0
+    mocap_max_error_m: float = 0.05
+    video_max_error_m: float = 0.10
+    video_max_cost: float = 0.15
+    single_thread_blas: bool = True
+    robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
+
+    def __post_init__(self):
+        if len(self.w_points) != len(TRACKED) or min(self.w_points) < 0:
+            raise ConfigError(
+                f"RetargetConfig.w_points: {self.w_points!r}; expected {len(TRACKED)} weights >= 0"
+            )
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and v < 0:
+                raise ConfigError(f"RetargetConfig.{f.name}: {v!r}; expected >= 0")
+        if self.fps != 50.0:
+            raise ConfigError(f"RetargetConfig.fps: {self.fps!r}; the dataset rate is 50 Hz")
+        if self.ik_iters < 1:
+            raise ConfigError(f"RetargetConfig.ik_iters: {self.ik_iters!r}; expected >= 1")
+        if self.robust_loss not in ("huber", "cauchy"):
+            raise ConfigError(f"RetargetConfig.robust_loss: {self.robust_loss!r}; expected 'huber' or 'cauchy'")
+        if not (0 < self.traj_rtol < 1):
+            raise ConfigError(f"RetargetConfig.traj_rtol: {self.traj_rtol!r}; expected in (0, 1)")
+
+    @classmethod
+    def default(cls) -> RetargetConfig:
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> RetargetConfig:
+        return cls()
+
+    @classmethod
+    def paper(cls) -> RetargetConfig:
+        return cls(traj_iters=12, traj_rtol=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class Targets:
+    """Scaled human targets at 50 Hz (§6.3). points (T, 10, 3) [m] for :data:`TRACKED`; point_valid (T, 10);
+    torso_yaw (T,) [rad]; foot_yaw (T, 2) [rad]; contact (T, 2); scales: the per-clip factors."""
+
+    points: np.ndarray
+    point_valid: np.ndarray
+    torso_yaw: np.ndarray
+    foot_yaw: np.ndarray
+    contact: np.ndarray
+    scales: dict
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.points)
+
+
+def _smooth(x, sigma):
+    from scipy.ndimage import gaussian_filter1d
+
+    return gaussian_filter1d(x, sigma, axis=0, mode="nearest") if sigma > 0 else x
+
+
+def _fill(x, ok):
+    """Linear interpolation of (T, ...) ``x`` over frames where ``ok`` is False (edges: nearest)."""
+    if ok.all() or not ok.any():
+        return x
+    t = np.arange(len(x))
+    flat = x.reshape(len(x), -1).copy()
+    for j in range(flat.shape[1]):
+        flat[~ok, j] = np.interp(t[~ok], t[ok], flat[ok, j])
+    return flat.reshape(x.shape)
+
+
+def _pin_stance(p: np.ndarray, contact: np.ndarray, ramp: int) -> np.ndarray:
+    """(T, 3) ankle targets with each stance segment replaced by its median xy at ``TOE_HEIGHT``, blended
+    linearly over ``ramp`` frames at both ends. A flat, non-sliding robot foot cannot follow the human ankle's
+    heel-to-toe roll, so the stance target is where the foot rests."""
+    out = p.copy()
+    T = len(p)
+    c = np.r_[False, contact, False].astype(int)
+    starts, stops = np.flatnonzero(np.diff(c) == 1), np.flatnonzero(np.diff(c) == -1)
+    for a, b in zip(starts, stops, strict=True):
+        pinned = np.r_[np.median(p[a:b, :2], axis=0), TOE_HEIGHT]
+        t = np.arange(max(0, a - ramp), min(T, b + ramp))
+        w = np.clip(np.minimum(t - a + 1, b - t) / ramp, 0, 1)[:, None] if b - a > 0 else np.ones((len(t), 1))
+        w = np.clip(np.minimum((t - (a - ramp)) / ramp, ((b + ramp) - 1 - t) / ramp), 0, 1)[:, None]
+        out[t] = (1 - w) * out[t] + w * pinned
+    return out
+
+
+def scale_targets(clip: MotionClip, fps: float = 50.0, fix_swaps: bool = False) -> Targets:
+    """Per-segment scaling of ``clip`` to the robot, resampled to ``fps`` (§6.3; factors from median lengths).
+    ``fix_swaps``: repair left/right leg label swaps first (:func:`ntp_lite.motion.repair_lr_swaps`, video)."""
+    c = clip.full()
+    n_swaps = 0
+    if fix_swaps:
+        c = repair_lr_swaps(c)
+        n_swaps = int(c.meta.get("lr_swaps_repaired", 0))
+    c = resample(c, fps)
+    P = c.pos.astype(float)
+    V = c.valid
+    if c.n_frames < 3:
+        raise RetargetError(f"{clip.origin}: needs >= 3 frames at {fps} Hz, got {c.n_frames}")
+    need = ["l_hip", "r_hip", "l_ankle", "r_ankle"]
+    ok_leg = V[:, [KP[n] for n in need]].all(1)
+    if ok_leg.sum() < 3:
+        raise RetargetError(f"{clip.origin}: fewer than 3 frames with hips and ankles valid")
+    contact = c.contact if c.contact is not None else np.ones((c.n_frames, 2), bool)
+    leg = np.concatenate(
+        [
+            np.linalg.norm(P[:, KP[f"{s}_hip"]] - P[:, KP[f"{s}_ankle"]], axis=1)[ok_leg & contact[:, i]]
+            for i, s in enumerate("lr")
+        ]
+    )
+    if len(leg) < 3:
+        leg = np.linalg.norm(P[ok_leg, KP["l_hip"]] - P[ok_leg, KP["l_ankle"]], axis=1)
+    s_leg = _DIGIT_LEG / float(np.median(leg))
+    # fill short gaps so every frame has a heading (tracking weights stay 0 on invalid frames)
+    Pf = _fill(P, ok_leg)
+    hipmid = 0.5 * (Pf[:, KP["l_hip"]] + Pf[:, KP["r_hip"]])
+    left = Pf[:, KP["l_hip"]] - Pf[:, KP["r_hip"]]
+    yaw = np.unwrap(np.arctan2(-left[:, 0], left[:, 1]))
+    yaw = _smooth(yaw, 0.2 * fps)
+    lat = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw)], -1)  # left unit vector
+    w_hip = float(np.median(np.linalg.norm(left[ok_leg], axis=1))) * s_leg
+    d_hip = 0.5 * (_DIGIT_HIP_W - w_hip)
+    out = np.zeros((c.n_frames, len(TRACKED), 3))
+    valid = np.zeros((c.n_frames, len(TRACKED)), bool)
+    for i, (_, kp) in enumerate(TRACKED[:4]):
+        sgn = 1.0 if kp[0] == "l" else -1.0
+        out[:, i] = s_leg * P[:, KP[kp]] + sgn * d_hip * lat
+        valid[:, i] = V[:, KP[kp]]
+    # ground: stance ankle targets at the toe-pitch height
+    ank_z = np.concatenate([out[contact[:, 0] & valid[:, 2], 2, 2], out[contact[:, 1] & valid[:, 3], 3, 2]])
+    if len(ank_z) < 3:
+        ank_z = np.minimum(out[ok_leg, 2, 2], out[ok_leg, 3, 2])
+    dz = TOE_HEIGHT - float(np.median(ank_z))
+    out[:, :4, 2] += dz
+    for i in (
+        0,
+        1,
+    ):  # stance: the ankle target stays put at mid-stance, at the toe-pitch height (§6.5 contact)
+        out[:, 2 + i] = _pin_stance(out[:, 2 + i], contact[:, i], ramp=max(1, int(round(0.06 * fps))))
+    hipmid_s = s_leg * hipmid + np.array([0, 0, dz])
+    # upper body: torso, upper arm, forearm factors
+    scales = {"s_leg": s_leg, "hip_width_shift_m": d_hip, "ground_shift_m": dz, "lr_swaps_repaired": n_swaps}
+    sh = [KP["l_shoulder"], KP["r_shoulder"]]
+    ok_sh = V[:, sh].all(1) & ok_leg
+    if ok_sh.sum() >= 3:
+        shmid = 0.5 * (P[:, sh[0]] + P[:, sh[1]])
+        s_torso = _DIGIT_TORSO / float(np.median(np.linalg.norm(shmid - hipmid, axis=1)[ok_sh]))
+        w_sh = float(np.median(np.linalg.norm(P[ok_sh, sh[0]] - P[ok_sh, sh[1]], axis=1))) * s_torso
+        d_sh = 0.5 * (_DIGIT_SHOULDER_W - w_sh)
+        scales.update(s_torso=s_torso, shoulder_width_shift_m=d_sh)
+        for side, sgn, (i_sh, i_el, i_wr) in (("l", 1.0, (4, 6, 8)), ("r", -1.0, (5, 7, 9))):
+            ps, pe, pw = P[:, KP[f"{side}_shoulder"]], P[:, KP[f"{side}_elbow"]], P[:, KP[f"{side}_wrist"]]
+            ok_e = V[:, KP[f"{side}_elbow"]] & V[:, KP[f"{side}_shoulder"]]
+            ok_w = ok_e & V[:, KP[f"{side}_wrist"]]
+            s_ua = (
+                _DIGIT_UPPER_ARM / float(np.median(np.linalg.norm(pe - ps, axis=1)[ok_e]))
+                if ok_e.sum() > 2
+                else 1
+            )
+            s_fa = (
+                _DIGIT_FOREARM / float(np.median(np.linalg.norm(pw - pe, axis=1)[ok_w]))
+                if ok_w.sum() > 2
+                else 1
+            )
+            scales[f"s_upper_arm_{side}"], scales[f"s_forearm_{side}"] = s_ua, s_fa
+            out[:, i_sh] = hipmid_s + s_torso * (ps - hipmid) + sgn * d_sh * lat
+            out[:, i_el] = out[:, i_sh] + s_ua * (pe - ps)
+            out[:, i_wr] = out[:, i_el] + s_fa * (pw - pe)
+            valid[:, i_sh] = ok_sh
+            valid[:, i_el] = ok_sh & ok_e
+            valid[:, i_wr] = ok_sh & ok_w
+    foot_yaw = np.zeros((c.n_frames, 2))
+    for i, s in enumerate("lr"):
+        d = _fill(P[:, KP[f"{s}_toe"]] - P[:, KP[f"{s}_heel"]], V[:, KP[f"{s}_toe"]] & V[:, KP[f"{s}_heel"]])
+        fy = np.arctan2(d[:, 1], d[:, 0])
+        foot_yaw[:, i] = yaw + np.angle(np.exp(1j * (fy - yaw)))
+        foot_yaw[:, i] = _smooth(foot_yaw[:, i], 1.0)
+    return Targets(
+        points=out,
+        point_valid=valid,
+        torso_yaw=yaw,
+        foot_yaw=foot_yaw,
+        contact=np.asarray(contact, bool),
+        scales={k: float(v) for k, v in scales.items()},
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class RetargetResult:
+    """A retargeted clip. q (T, 29) Pinocchio configurations (tarsus expanded); qd (T, 26) reduced velocities
+    (base twist in the base frame, then the 20 actuated joints); points (T, 10, 3) robot points; metrics."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    points: np.ndarray
+    targets: Targets
+    metrics: dict
+    q_ik: np.ndarray | None = None
+
+
+class _BatchFK:
+    """Forward kinematics and world-aligned frame Jacobians of many configurations at once, in numpy.
+
+    Reproduces Pinocchio's ``framesForwardKinematics`` / ``getFrameJacobian(LOCAL_WORLD_ALIGNED)`` for a tree of
+    one free flyer (joint 1) and revolute joints (checked against Pinocchio in ``tests/test_retarget.py``).
+    Reading placements out of Pinocchio costs microseconds per SE3 object in Python; this costs microseconds
+    per joint for a whole clip."""
+
+    def __init__(self, model, data, q_ref: np.ndarray, frames: list[int]):
+        import pinocchio as pin
+
+        m = model
+        if m.joints[1].shortname() != "JointModelFreeFlyer":
+            raise RetargetError(f"batch FK expects joint 1 to be a free flyer, got {m.joints[1].shortname()}")
+        self.nj, self.nv = m.njoints, m.nv
+        self.parents = np.array(m.parents)
+        self.pl_R = np.array([m.jointPlacements[j].rotation for j in range(m.njoints)])
+        self.pl_p = np.array([m.jointPlacements[j].translation for j in range(m.njoints)])
+        self.iq = np.array(m.idx_qs)
+        self.iv = np.array(m.idx_vs)
+        pin.computeJointJacobians(m, data, q_ref)
+        self.axis = np.zeros((m.njoints, 3))
+        for j in range(2, m.njoints):
+            if m.nvs[j] != 1:
+                raise RetargetError(f"batch FK expects revolute joints, joint {m.names[j]!r} has nv {m.nvs[j]}")
+            a = data.oMi[j].rotation.T @ data.J[3:, m.idx_vs[j]]
+            self.axis[j] = a / np.linalg.norm(a)
+        K = _skew_many(self.axis)
+        self.K, self.K2 = K, K @ K
+        depth = np.zeros(m.njoints, int)
+        for j in range(2, m.njoints):
+            depth[j] = depth[m.parents[j]] + 1
+        self.levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
+        self.frames = list(frames)
+        self.f_joint = np.array([m.frames[f].parentJoint for f in frames])
+        self.f_R = np.array([m.frames[f].placement.rotation for f in frames])
+        self.f_p = np.array([m.frames[f].placement.translation for f in frames])
+        # per frame: the revolute joints on its support path (padded to the longest path; padding is masked)
+        sup = [[k for k in m.supports[int(j)] if k >= 2] for j in self.f_joint]
+        S = max(len(s) for s in sup)
+        self.sup = np.array([s + [s[-1] if s else 2] * (S - len(s)) for s in sup])
+        self.sup_mask = np.array([[1.0] * len(s) + [0.0] * (S - len(s)) for s in sup])
+        self.sup_v = np.where(self.sup_mask > 0, self.iv[self.sup], m.nv)  # padding -> a dummy column nv
+
+    def __call__(self, Q: np.ndarray, jac: bool = True):
+        """Frame positions (T, F, 3), rotations (T, F, 3, 3), and with ``jac`` Jacobians (T, F, 6, nv)."""
+        T = len(Q)
+        oR = np.empty((T, self.nj, 3, 3))
+        op = np.empty((T, self.nj, 3))
+        Rb = _quat_xyzw_to_mat(Q[:, 3:7])
+        oR[:, 1] = self.pl_R[1] @ Rb
+        op[:, 1] = self.pl_p[1] + Q[:, 0:3] @ self.pl_R[1].T
+        for js in self.levels:  # all joints of one tree depth at once
+            Rp = oR[:, self.parents[js]]
+            th = Q[:, self.iq[js]][..., None, None]
+            Rq = np.eye(3) + np.sin(th) * self.K[js] + (1 - np.cos(th)) * self.K2[js]
+            op[:, js] = op[:, self.parents[js]] + (Rp @ self.pl_p[js][..., None])[..., 0]
+            oR[:, js] = (Rp @ self.pl_R[js]) @ Rq
+        Rj = oR[:, self.f_joint]
+        P = op[:, self.f_joint] + np.einsum("tfij,fj->tfi", Rj, self.f_p)
+        R = Rj @ self.f_R
+        if not jac:
+            return P, R, None
+        F = len(self.frames)
+        Jt = np.zeros((T, F, self.nv + 1, 6))  # transposed, with a dummy column for the padding
+        A = np.einsum("tkij,kj->tki", oR, self.axis)[:, self.sup]  # world joint axes (T, F, S, 3)
+        fi = np.arange(F)[:, None]
+        Jt[:, fi, self.sup_v, :3] = np.cross(A, P[:, :, None, :] - op[:, self.sup])
+        Jt[:, fi, self.sup_v, 3:] = A
+        J = Jt[:, :, : self.nv].transpose(0, 1, 3, 2)
+        # free flyer: v_p = R_b v + (R_b w) x (p - p_b)
+        Rb = oR[:, 1]
+        J[:, :, :3, 0:3] = Rb[:, None]
+        J[:, :, :3, 3:6] = -_skew_many(P - op[:, 1, None]) @ Rb[:, None]
+        J[:, :, 3:, 3:6] = Rb[:, None]
+        return P, R, J
+
+
+def _quat_xyzw_to_mat(q):
+    """(T, 4) unit quaternions (x, y, z, w), Pinocchio's order, to rotation matrices (T, 3, 3)."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+class Retargeter:
+    """Pinocchio model of the robot in reduced coordinates, the per-frame IK and the trajectory optimisation.
+
+    All residuals and Jacobians are assembled for the whole clip at once in numpy: the only per-frame Python is
+    one loop that reads Pinocchio's frame placements and Jacobians (:meth:`kinematics`)."""
+
+    NV = 26
+    NX = 52
+
+    def __init__(self, cfg: RetargetConfig | None = None, xml_path: str | Path | None = None):
+        import mujoco
+        import pinocchio as pin
+
+        from ntp_lite.pinocchio_io import load_pinocchio
+
+        self.cfg = cfg or RetargetConfig.default()
+        if self.cfg.single_thread_blas:
+            limit_blas_threads(1)
+        if xml_path is None:
+            with tempfile.TemporaryDirectory() as d:
+                xml_path = export_xml(Path(d) / "digit.xml", self.cfg.robot)
+                self.model = load_pinocchio(xml_path)
+                mj = mujoco.MjModel.from_xml_path(str(xml_path))
+        else:
+            self.model = load_pinocchio(xml_path)
+            mj = mujoco.MjModel.from_xml_path(str(xml_path))
+        self.pin = pin
+        self.data = self.model.createData()
+        m = self.model
+        self.act_q = np.array([m.idx_qs[m.getJointId(n)] for n in ACTUATED_JOINTS])
+        self.act_v = np.array([m.idx_vs[m.getJointId(n)] for n in ACTUATED_JOINTS])
+        self.knee_q = np.array([m.idx_qs[m.getJointId(f"{s}_knee")] for s in ("left", "right")])
+        self.tars_q = np.array([m.idx_qs[m.getJointId(f"{s}_tarsus")] for s in ("left", "right")])
+        self.tars_v = np.array([m.idx_vs[m.getJointId(f"{s}_tarsus")] for s in ("left", "right")])
+        self.knee_red = np.array([6 + ACTUATED_JOINTS.index(f"{s}_knee") for s in ("left", "right")])
+        self.c0 = np.array([TARSUS_C0, -TARSUS_C0])
+        self.red_cols = np.r_[np.arange(6), self.act_v]
+        lo, hi = m.lowerPositionLimit[self.act_q].copy(), m.upperPositionLimit[self.act_q].copy()
+        for i, s in enumerate(("left", "right")):  # effective knee range through tarsus = c0 - knee (§5.3)
+            k = ACTUATED_JOINTS.index(f"{s}_knee")
+            tl, th = m.lowerPositionLimit[self.tars_q[i]], m.upperPositionLimit[self.tars_q[i]]
+            lo[k], hi[k] = max(lo[k], self.c0[i] - th), min(hi[k], self.c0[i] - tl)
+        self.q_lo, self.q_hi = lo, hi
+        self.v_max = np.array([VELOCITY_LIMITS[n.split("_", 1)[1]] for n in ACTUATED_JOINTS])
+        key = mj.key("stand")
+        from ntp_lite.pinocchio_io import mujoco_to_pinocchio_q
+
+        self.q_stand = mujoco_to_pinocchio_q(np.array(key.qpos))
+        self.q_nom = self.q_stand[self.act_q].copy()
+        fid = m.getFrameId
+        self.point_frames = [
+            fid(n, pin.FrameType.JOINT) if n != "left_hand" and n != "right_hand" else fid(n)
+            for n, _ in TRACKED
+        ]
+        self.torso_frame = fid("torso", pin.FrameType.BODY)
+        self.foot_frames = [fid(f"{s}_foot", pin.FrameType.BODY) for s in ("left", "right")]
+        self.mid_frames = [fid(f"{s}_foot_mid") for s in ("left", "right")]
+        # frames read per configuration: 10 tracked points, torso, feet (rotations too); foot-mid sites are
+        # derived from the foot frames (same body)
+        self.frames = list(self.point_frames) + [self.torso_frame] + list(self.foot_frames)
+        pin.framesForwardKinematics(m, self.data, self.q_stand)
+        self.mid_offset = np.array(
+            [
+                self.data.oMf[f].rotation.T @ (self.data.oMf[g].translation - self.data.oMf[f].translation)
+                for f, g in zip(self.foot_frames, self.mid_frames, strict=True)
+            ]
+        )
+        self.w_pts = np.sqrt(np.asarray(self.cfg.w_points))
+        self._fk = _BatchFK(m, self.data, self.q_stand, self.frames)
+
+    # -- coordinates -----------------------------------------------------------------------------------------
+    def expand(self, q: np.ndarray) -> np.ndarray:
+        """Impose tarsus = c0 - knee (left; negated c0 on the right) on configuration(s) ``q`` (..., nq), in
+        place."""
+        q[..., self.tars_q] = self.c0 - q[..., self.knee_q]
+        return q
+
+    def integrate(self, q: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """q (+) dx for a reduced tangent dx (26,): base via the free-flyer exponential, joints additive."""
+        v = np.zeros(self.model.nv)
+        v[self.red_cols] = dx
+        v[self.tars_v] = -dx[self.knee_red]
+        out = self.pin.integrate(self.model, q, v)
+        return self.expand(out)
+
+    def integrate_many(self, Q: np.ndarray, DX: np.ndarray) -> np.ndarray:
+        """Row-wise :meth:`integrate` of (T, nq) configurations by (T, 26) reduced tangents."""
+        out = Q.copy()
+        out[:, self.act_q] += DX[:, 6:]
+        integ, model = self.pin.integrate, self.model
+        nv = np.zeros(model.nv)
+        for t in range(len(Q)):  # free-flyer exponential of the base (the joints are additive)
+            nv[:6] = DX[t, :6]
+            out[t, :7] = integ(model, Q[t], nv)[:7]
+        return self.expand(out)
+
+    def difference(self, q0, q1) -> np.ndarray:
+        """Reduced tangent (26,) with q0 (+) d = q1."""
+        return self.pin.difference(self.model, q0, q1)[self.red_cols]
+
+    def clamp(self, Q: np.ndarray) -> np.ndarray:
+        """Clip the actuated joints of (T, nq) configurations to the bounds (in place) and expand the tarsus."""
+        Q[..., self.act_q] = np.clip(Q[..., self.act_q], self.q_lo, self.q_hi)
+        return self.expand(Q)
+
+    # -- kinematics of a whole trajectory -------------------------------------------------------------------------
+    def kinematics(self, Q: np.ndarray, jac: bool = True):
+        """Positions P (T, 13, 3) of :attr:`frames`, their rotations R (T, 13, 3, 3), and, with ``jac``,
+        world-aligned Jacobians (T, 13, 6, 26) w.r.t. the reduced tangent (knee column includes -d/d tarsus).
+        Batched numpy FK (:class:`_BatchFK`), equal to Pinocchio's to rounding."""
+        P, R, J = self._fk(Q, jac)
+        Jr = None
+        if jac:
+            Jr = J[..., self.red_cols]
+            Jr[..., self.knee_red] -= J[..., self.tars_v]
+        return P, R[:, 10:], Jr
+
+    def kinematics_pinocchio(self, Q: np.ndarray, jac: bool = True):
+        """:meth:`kinematics` computed frame by frame with Pinocchio (the reference for the batched FK)."""
+        pin, m, d = self.pin, self.model, self.data
+        T, F = len(Q), len(self.frames)
+        P, R = np.empty((T, F, 3)), np.empty((T, F, 3, 3))
+        J = np.empty((T, F, 6, m.nv))
+        for t in range(T):
+            pin.computeJointJacobians(m, d, Q[t])
+            pin.updateFramePlacements(m, d)
+            for i, f in enumerate(self.frames):
+                P[t, i], R[t, i] = d.oMf[f].translation, d.oMf[f].rotation
+                J[t, i] = pin.getFrameJacobian(m, d, f, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        Jr = J[..., self.red_cols]
+        Jr[..., self.knee_red] -= J[..., self.tars_v]
+        return P, R[:, 10:], Jr if jac else None
+
+    def _mids(self, P, R, Jr):
+        """Foot-mid sites (T, 2, 3) and, with Jacobians, their linear Jacobians (T, 2, 3, 26)."""
+        off = np.einsum("tfij,fj->tfi", R[:, 1:], self.mid_offset)
+        mids = P[:, 11:13] + off
+        if Jr is None:
+            return mids, None
+        Jf = Jr[:, 11:13]
+        return mids, Jf[:, :, :3] - np.einsum("tfij,tfjk->tfik", _skew_many(off), Jf[:, :, 3:])
+
+    # -- per-frame residuals (vectorised over frames) -----------------------------------------------------------
+    def frame_terms(self, Q, tg: Targets, kin=None, jac: bool = True, robust: float = 0.0, rw=None):
+        """Residual rows of every frame that depend on q_t only.
+
+        Returns a dict: ``r`` (T, 89) weighted residuals (tracked points 30, torso orientation 3, feet orientation
+        6, stance sole height 2, sole-corner penetration 8, posture 20, position-limit hinges 20), ``J`` (T, 89,
+        26) their Jacobians, ``pts`` (T, 10, 3) robot points, ``mids`` / ``Jmid`` the foot-mid sites and their
+        Jacobians, ``cost`` (T,) the per-frame cost (Huber/Cauchy on the point errors if ``robust`` > 0 [m])
+        and ``rw`` (T, 10) the robust IRLS weights used (``rw`` given: use those instead)."""
+        cfg = self.cfg
+        P, R, Jr = kin if kin is not None else self.kinematics(Q, jac)
+        T = len(Q)
+        pts = P[:, :10]
+        diff = pts - tg.points[:T]
+        wv = tg.point_valid[:T] * self.w_pts
+        err = np.linalg.norm(diff, axis=2)
+        if rw is None:
+            rw = robust_weights(err, robust, cfg.robust_loss)
+        w = wv * np.sqrt(rw)
+        r_pts = (diff * w[..., None]).reshape(T, 30)
+        if robust > 0:
+            c_pts = (wv**2 * robust_rho(err, robust, cfg.robust_loss)).sum(1)
+        else:
+            c_pts = (r_pts**2).sum(1)
+        # torso: yaw to the heading, roll/pitch upright; feet: yaw from heel -> toe, flat in stance
+        Rz = _rotz_many(tg.torso_yaw[:T])
+        E_t = np.einsum("tji,tjk->tik", Rz, R[:, 0])
+        e_t, JL_t = _log3_many(E_t, jac)
+        wt = np.sqrt([cfg.w_torso_tilt, cfg.w_torso_tilt, cfg.w_torso_yaw])
+        r_tor = wt * e_t
+        Ef = np.einsum("tfji,tfjk->tfik", _rotz_many(tg.foot_yaw[:T]), R[:, 1:])
+        e_f, JL_f = _log3_many(Ef.reshape(T * 2, 3, 3), jac)
+        stance = tg.contact[:T].astype(float)
+        wfl = np.where(stance > 0, np.sqrt(cfg.w_foot_flat), np.sqrt(cfg.w_foot_swing))
+        wf = np.stack([wfl, wfl, np.full_like(wfl, np.sqrt(cfg.w_foot_yaw))], -1)  # (T, 2, 3)
+        r_feet = wf * e_f.reshape(T, 2, 3)
+        mids, Jmid = self._mids(P, R, Jr)
+        ws = np.sqrt(cfg.w_stance_height) * stance
+        r_st = ws * mids[:, :, 2]
+        # sole corners below the ground (hinge)
+        off = np.einsum("tfij,cj->tfci", R[:, 1:], _FOOT_CORNERS)  # (T, 2, 4, 3)
+        cz = P[:, 11:13, None, 2] + off[..., 2]
+        pen = cz < 0
+        wp = np.sqrt(cfg.w_penetration)
+        r_pen = wp * np.where(pen, cz, 0.0)
+        qa = Q[:, self.act_q]
+        lq, wl = np.sqrt(cfg.lam_q), np.sqrt(cfg.w_limits)
+        over = qa - (self.q_hi - cfg.limit_margin)
+        under = (self.q_lo + cfg.limit_margin) - qa
+        hinge = np.where(over > 0, over, 0.0) - np.where(under > 0, under, 0.0)
+        r = np.concatenate(
+            [r_pts, r_tor, r_feet.reshape(T, 6), r_st, r_pen.reshape(T, 8), lq * (qa - self.q_nom), wl * hinge],
+            axis=1,
+        )
+        rest = r[:, 30:]
+        out = {"r": r, "pts": pts, "mids": mids, "Jmid": Jmid, "rw": rw, "cost": c_pts + (rest**2).sum(1)}
+        if not jac:
+            return out
+        J = np.zeros((T, 89, 26))
+        J[:, :30] = (w[..., None, None] * Jr[:, :10, :3]).reshape(T, 30, 26)
+        # orientation: d log(E) = Jlog3(E) R^T omega_world
+        Jw_t = np.einsum("tji,tjk->tik", R[:, 0], Jr[:, 10, 3:])
+        J[:, 30:33] = wt[:, None] * np.einsum("tij,tjk->tik", JL_t, Jw_t)
+        Jw_f = np.einsum("tfji,tfjk->tfik", R[:, 1:], Jr[:, 11:13, 3:])
+        J[:, 33:39] = (wf[..., None] * np.einsum("tfij,tfjk->tfik", JL_f.reshape(T, 2, 3, 3), Jw_f)).reshape(
+            T, 6, 26
+        )
+        J[:, 39:41] = ws[..., None] * Jmid[:, :, 2]
+        # corner z: J_lin_z + a_y * J_ang_x - a_x * J_ang_y  (a = corner - foot origin)
+        Jf = Jr[:, 11:13]
+        Jc = (
+            Jf[:, :, None, 2]
+            + off[..., 1, None] * Jf[:, :, None, 3]
+            - off[..., 0, None] * Jf[:, :, None, 4]
+        )
+        J[:, 41:49] = (wp * pen[..., None] * Jc).reshape(T, 8, 26)
+        ar = np.arange(20)
+        J[:, 49 + ar, 6 + ar] = lq
+        J[:, 69 + ar, 6 + ar] = wl * ((over > 0) | (under > 0))
+        out["J"] = J
+        return out
+
+    # -- per-frame IK (warm start, §6.4) -----------------------------------------------------------------------
+    def initial_q(self, tg: Targets) -> np.ndarray:
+        """(T, nq) nominal standing pose under the hip-midpoint target, yawed to the target heading."""
+        T = tg.n_frames
+        Q = np.repeat(self.q_stand[None], T, 0)
+        ok = tg.point_valid[:, 0] & tg.point_valid[:, 1]
+        hm = _fill(0.5 * (tg.points[:, 0] + tg.points[:, 1]), ok)
+        Q[:, 0:3] = hm + np.array([0.0, 0.0, 0.118])
+        yaw = tg.torso_yaw
+        Q[:, 3:7] = np.stack([np.zeros(T), np.zeros(T), np.sin(yaw / 2), np.cos(yaw / 2)], -1)  # (x, y, z, w)
+        return Q
+
+    def per_frame_ik(self, tg: Targets, Q0: np.ndarray | None = None, iters: int | None = None) -> np.ndarray:
+        """(T, 29) damped-least-squares IK of the per-frame terms, all frames at once (each frame's
+        Levenberg-Marquardt step is accepted or rejected on its own cost), clamped to the position bounds.
+        Starts from ``Q0`` or :meth:`initial_q`."""
+        Q = self.clamp(self.initial_q(tg) if Q0 is None else Q0.copy())
+        iters = self.cfg.ik_iters if iters is None else iters
+        T = len(Q)
+        mu = np.full(T, self.cfg.ik_damping)
+        ft = self.frame_terms(Q, tg)
+        idx = np.arange(26)
+        for _ in range(iters):
+            J, r = ft["J"], ft["r"]
+            H = np.matmul(J.transpose(0, 2, 1), J)
+            g = np.einsum("tmi,tm->ti", J, r)
+            H[:, idx, idx] += mu[:, None] * (1.0 + H[:, idx, idx])
+            dx = -np.linalg.solve(H, g[..., None])[..., 0]
+            Qn = self.clamp(self.integrate_many(Q, dx))
+            fn = self.frame_terms(Qn, tg)  # linearised at the trial point: reused where it is accepted
+            acc = fn["cost"] < ft["cost"]
+            mu = np.where(acc, np.maximum(mu / 3, 1e-6), mu * 10)
+            if not acc.any():
+                break
+            Q[acc] = Qn[acc]
+            for k, v in fn.items():
+                ft[k][acc] = v[acc]
+            if np.abs(dx[acc]).max() < 1e-5:
+                break
+        return Q
+
+    def finite_difference_velocities(self, Q: np.ndarray) -> np.ndarray:
+        """(T, 26) central differences of a configuration trajectory (one-sided at the ends)."""
+        T, dt = len(Q), 1.0 / self.cfg.fps
+        V = np.zeros((T, 26))
+        if T < 2:
+            return V
+        D = np.array([self.difference(Q[t], Q[t + 1]) for t in range(T - 1)]) / dt  # (T-1, 26)
+        V[0], V[-1] = D[0], D[-1]
+        V[1:-1] = 0.5 * (D[:-1] + D[1:])
+        return V
+
+    # -- trajectory optimisation (§6.5) -------------------------------------------------------------------------
+    def traj_terms(self, Q, V, tg, jac: bool = True, robust: float = 0.0, rw=None, lam_a: float | None = None):
+        """All residual groups of the trajectory problem.
+
+        Frame terms (:meth:`frame_terms`); velocity rows ``rv`` (T, 40) = joint velocity regularisation and
+        velocity-limit hinges (diagonal Jacobian ``dv`` (T, 40) on the joint-velocity columns); coupling rows
+        ``rc`` (T-1, 56) between frames t and t+1 = smoothness of qdot 26, trapezoidal integration 26, stance
+        foot slip 4, with Jacobians ``A0`` / ``A1`` (T-1, 56, 52) w.r.t. x_t / x_t+1 = (dq, dqdot). ``cost``:
+        the total objective."""
+        cfg, T, dt = self.cfg, len(Q), 1.0 / self.cfg.fps
+        ft = self.frame_terms(Q, tg, jac=jac, robust=robust, rw=rw)
+        lam_a = cfg.lam_a if lam_a is None else lam_a
+        wi, wa, wv = np.sqrt(cfg.w_integration), np.sqrt(lam_a) / dt, np.sqrt(cfg.lam_v)
+        wl, wsl = np.sqrt(cfg.w_limits), np.sqrt(cfg.w_slip)
+        va = V[:, 6:]
+        over = np.abs(va) - (self.v_max - cfg.vel_margin)
+        act = over > 0
+        rv = np.concatenate([wv * va, wl * np.where(act, over, 0.0)], axis=1)
+        n = T - 1
+        rc = np.zeros((n, 56))
+        if n > 0:
+            rc[:, :26] = wa * (V[1:] - V[:-1])
+            dq = np.empty((n, 26))
+            base = np.empty((n, 2, 6, 6)) if jac else None
+            pin, m = self.pin, self.model
+            for t in range(n):
+                dq[t, :6] = pin.difference(m, Q[t], Q[t + 1])[:6]
+                if jac:
+                    base[t, 0] = pin.dDifference(m, Q[t], Q[t + 1], pin.ARG0)[:6, :6]
+                    base[t, 1] = pin.dDifference(m, Q[t], Q[t + 1], pin.ARG1)[:6, :6]
+            dq[:, 6:] = Q[1:, self.act_q] - Q[:-1, self.act_q]
+            rc[:, 26:52] = wi * (dq - 0.5 * dt * (V[:-1] + V[1:]))
+            both = (tg.contact[:-1] & tg.contact[1:])[:T - 1].astype(float)  # (n, 2)
+            mids = ft["mids"]
+            rc[:, 52:56] = (wsl * both[..., None] * (mids[1:, :, :2] - mids[:-1, :, :2])).reshape(n, 4)
+        out = dict(ft, rv=rv, rc=rc, cost=float(ft["cost"].sum() + (rv**2).sum() + (rc**2).sum()))
+        if not jac:
+            return out
+        dv = np.concatenate([np.full((T, 20), wv), wl * act * np.sign(va)], axis=1)
+        A0 = np.zeros((n, 56, 52))
+        A1 = np.zeros((n, 56, 52))
+        if n > 0:
+            ar = np.arange(26)
+            A0[:, ar, 26 + ar], A1[:, ar, 26 + ar] = -wa, wa
+            ai = 26 + ar
+            A0[:, 26:32, :6], A1[:, 26:32, :6] = wi * base[:, 0], wi * base[:, 1]
+            A0[:, ai[6:], ar[6:]], A1[:, ai[6:], ar[6:]] = -wi, wi
+            A0[:, ai, 26 + ar] = A1[:, ai, 26 + ar] = -0.5 * dt * wi
+            Jm = ft["Jmid"][:, :, :2]  # (T, 2, 2, 26)
+            s = (wsl * both)[..., None, None]
+            A0[:, 52:56, :26] = (-s * Jm[:-1]).reshape(n, 4, 26)
+            A1[:, 52:56, :26] = (s * Jm[1:]).reshape(n, 4, 26)
+        out.update(dv=dv, A0=A0, A1=A1)
+        return out
+
+    def normal_equations(self, tt):
+        """Block-tridiagonal Gauss-Newton system of :meth:`traj_terms`: diagonal blocks D (T, 52, 52), upper
+        off-diagonal blocks O (T-1, 52, 52), gradient g (T, 52) (H x = g, step = -x)."""
+        J, r, A0, A1, rc = tt["J"], tt["r"], tt["A0"], tt["A1"], tt["rc"]
+        T = len(r)
+        D = np.zeros((T, 52, 52))
+        g = np.zeros((T, 52))
+        D[:, :26, :26] = np.matmul(J.transpose(0, 2, 1), J)
+        g[:, :26] = np.einsum("tmi,tm->ti", J, r)
+        iv = 32 + np.arange(20)
+        dv, rv = tt["dv"], tt["rv"]
+        D[:, iv, iv] += dv[:, :20] ** 2 + dv[:, 20:] ** 2
+        g[:, iv] += dv[:, :20] * rv[:, :20] + dv[:, 20:] * rv[:, 20:]
+        A0t, A1t = A0.transpose(0, 2, 1), A1.transpose(0, 2, 1)
+        D[:-1] += np.matmul(A0t, A0)
+        D[1:] += np.matmul(A1t, A1)
+        O = np.matmul(A0t, A1)
+        g[:-1] += np.einsum("tij,tj->ti", A0t, rc)
+        g[1:] += np.einsum("tij,tj->ti", A1t, rc)
+        return D, O, g
+
+    def optimize(self, Q: np.ndarray, V: np.ndarray, tg: Targets, iters: int | None = None, video: bool = False):
+        """Levenberg-Marquardt over the stacked trajectory (banded Cholesky of the block-tridiagonal normal
+        matrix); returns (Q, V, cost history). ``video``: the robust point loss and smoothing of the video
+        stream (:attr:`RetargetConfig.video_robust_m`, ``video_lam_a``). Stops when the relative cost
+        decrease is below ``traj_rtol``."""
+        cfg = self.cfg
+        iters = cfg.traj_iters if iters is None else iters
+        robust = cfg.video_robust_m if video else cfg.robust_m
+        lam_a = cfg.video_lam_a if video else cfg.lam_a
+        Q, V = Q.copy(), V.copy()
+        tt = self.traj_terms(Q, V, tg, robust=robust, lam_a=lam_a)
+        cost = tt["cost"]
+        hist = [cost]
+        mu = 1e-4
+        for _ in range(iters):
+            D, O, g = self.normal_equations(tt)
+            idx = np.arange(52)
+            for _ in range(6):
+                Dm = D.copy()
+                Dm[:, idx, idx] += mu * (1.0 + D[:, idx, idx]) + 1e-9
+                step = -_block_tridiag_solve(Dm, O, g)
+                Qn = self.clamp(self.integrate_many(Q, step[:, :26]))
+                Vn = V + step[:, 26:]
+                tn = self.traj_terms(Qn, Vn, tg, robust=robust, lam_a=lam_a)  # linearised at the trial point
+                if tn["cost"] < cost:
+                    Q, V, tt, cost = Qn, Vn, tn, tn["cost"]
+                    mu = max(mu / 3, 1e-7)
+                    break
+                mu *= 10
+            else:
+                break
+            hist.append(cost)
+            if hist[-2] - hist[-1] < cfg.traj_rtol * hist[-2]:
+                break
+        return Q, V, hist
+
+    # -- whole pipeline ------------------------------------------------------------------------------------------
+    def retarget(self, clip: MotionClip, optimize: bool = True) -> RetargetResult:
+        """Scale, per-frame IK, trajectory optimisation and metrics for one clip. Video clips (``source ==
+        'video'``) get left/right swap repair, the robust point loss and stronger smoothing."""
+        cfg = self.cfg
+        video = clip.source == "video"
+        clip, time_scale = time_scale_clip(clip, cfg.max_root_speed)
+        tg = scale_targets(clip, cfg.fps, fix_swaps=video and cfg.video_fix_swaps)
+        tg.scales["time_scale"] = time_scale
+        Q_ik = self.per_frame_ik(tg)
+        V = self.finite_difference_velocities(Q_ik)
+        Q, hist = Q_ik, []
+        if optimize and cfg.traj_iters > 0:
+            Q, V, hist = self.optimize(Q_ik, V, tg, video=video)
+        robust = cfg.video_robust_m if video else cfg.robust_m
+        tt = self.traj_terms(Q, V, tg, jac=False, robust=robust, lam_a=cfg.video_lam_a if video else cfg.lam_a)
+        metrics = self.metrics(Q, V, tg, tt["pts"], tt["mids"], tt["cost"])
+        metrics["cost_history"] = [round(h, 6) for h in hist]
+        return RetargetResult(q=Q, qd=V, points=tt["pts"], targets=tg, metrics=metrics, q_ik=Q_ik)
+
+    def metrics(self, Q, V, tg, pts, mids, total_cost) -> dict:
+        """QA metrics of §7 for a retargeted clip."""
+        T, dt = len(Q), 1.0 / self.cfg.fps
+        err = np.linalg.norm(pts - tg.points, axis=2)
+        m = tg.point_valid
+        legs, arms = m.copy(), m.copy()
+        legs[:, list(ARM_POINTS)] = False
+        arms[:, list(LEG_POINTS)] = False
+        qa = Q[:, self.act_q]
+        pos_excess = np.maximum(qa - self.q_hi, self.q_lo - qa)
+        vel_excess = np.abs(V[:, 6:]) - self.v_max
+        integ = (
+            np.array(
+                [np.abs(self.difference(Q[t], Q[t + 1]) - 0.5 * dt * (V[t] + V[t + 1])).max() for t in range(T - 1)]
+            )
+            if T > 1
+            else np.zeros(1)
+        )
+        # foot sliding on stance frames, robot vs source (scaled ankle targets)
+        slip_r, slip_h, steps = 0.0, 0.0, 0
+        speed_r = []
+        for i in range(2):
+            c = tg.contact[:, i]
+            both = c[:-1] & c[1:]
+            dr = np.linalg.norm(np.diff(mids[:, i, :2], axis=0), axis=1)
+            dh = np.linalg.norm(np.diff(tg.points[:, 2 + i, :2], axis=0), axis=1)
+            slip_r += float(dr[both].sum())
+            slip_h += float(dh[both].sum())
+            steps += int(np.sum(np.diff(c.astype(int)) == 1) + int(c[0]))
+            speed_r.extend((dr[both] / dt).tolist())
+        steps = max(steps, 1)
+        low = self.lowest_corners(Q)
+        k_active = max(int(m.sum()) / max(T, 1), 1.0)
+        return {
+            "frames": int(T),
+            "mean_keypoint_error_cm": float(100 * err[m].mean()) if m.any() else float("nan"),
+            "legs_keypoint_error_cm": float(100 * err[legs].mean()) if legs.any() else float("nan"),
+            "arms_keypoint_error_cm": float(100 * err[arms].mean()) if arms.any() else float("nan"),
+            "p95_keypoint_error_cm": float(100 * np.percentile(err[m], 95)) if m.any() else float("nan"),
+            "limit_violations": int((pos_excess > 1e-3).sum() + (vel_excess > 1e-3).sum()),
+            "max_position_excess_rad": float(max(pos_excess.max(), 0.0)),
+            "max_velocity_excess_rad_s": float(max(vel_excess.max(), 0.0)),
+            "integration_residual_max": float(integ.max()),
+            "foot_slide_cm_per_step": 100 * slip_r / steps,
+            "source_foot_slide_cm_per_step": 100 * slip_h / steps,
+            "stance_foot_speed_cm_s": float(100 * np.mean(speed_r)) if speed_r else 0.0,
+            "penetration_max_cm": float(100 * max(0.0, -low.min())),
+            "penetration_mean_cm": float(100 * np.maximum(0.0, -low).mean()),
+            "penetration_frames_over_5mm_pct": float(100 * np.mean(low.min(axis=1) < -0.005)),
+            "cost_normalised": float(total_cost / (T * k_active)),
+            "time_scale": float(tg.scales.get("time_scale", 1.0)),
+        }
+
+    def lowest_corners(self, Q):
+        """(T, 2) height of the lowest sole corner of each foot."""
+        P, R, _ = self.kinematics(Q, jac=False)
+        z = P[:, 11:13, None, 2] + np.einsum("tfij,cj->tfci", R[:, 1:], _FOOT_CORNERS)[..., 2]
+        return z.min(axis=2)
+
+
+def _skew_many(v):
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def _rotz_many(a):
+    c, s = np.cos(a), np.sin(a)
+    z, o = np.zeros_like(a), np.ones_like(a)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def _log3_many(E, jac=True):
+    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3) and, with ``jac``, Pinocchio's Jlog3 (N, 3, 3)."""
+    tr = np.clip((np.trace(E, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    th = np.arccos(tr)
+    vee = 0.5 * np.stack([E[..., 2, 1] - E[..., 1, 2], E[..., 0, 2] - E[..., 2, 0], E[..., 1, 0] - E[..., 0, 1]], -1)
+    s = np.sin(th)
+    small = th < 1e-4
+    fac = np.where(small, 1.0 + th**2 / 6, th / np.where(small, 1.0, s))
+    w = fac[..., None] * vee
+    near_pi = th > np.pi - 1e-3
+    if near_pi.any():  # rare: fall back to Pinocchio's log3 there
+        import pinocchio as pin
+
+        for i in np.flatnonzero(near_pi):
+            w[i] = pin.log3(E[i])
+    if not jac:
+        return w, None
+    W = _skew_many(w)
+    th2 = np.where(small, 1.0, th**2)
+    c = np.where(small, 1.0 / 12.0, 1.0 / th2 - (1 + np.cos(th)) / (2 * np.where(small, 1.0, th * s)))
+    JL = np.eye(3) + 0.5 * W + c[..., None, None] * (W @ W)
+    return w, JL
+
+
+def robust_weights(err: np.ndarray, scale: float, kind: str = "huber") -> np.ndarray:
+    """IRLS weights psi(e) = rho'(e) / (2 e) of point errors ``err`` [m] for a Huber or Cauchy loss with
+    ``scale`` [m] (scale 0: ones, plain least squares)."""
+    if scale <= 0:
+        return np.ones_like(err)
+    if kind == "cauchy":
+        return 1.0 / (1.0 + (err / scale) ** 2)
+    return np.minimum(1.0, scale / np.maximum(err, 1e-12))
+
+
+def robust_rho(err: np.ndarray, scale: float, kind: str = "huber") -> np.ndarray:
+    """The robust loss rho(e) (= e^2 for small e) matching :func:`robust_weights`."""
+    if scale <= 0:
+        return err**2
+    if kind == "cauchy":
+        return scale**2 * np.log1p((err / scale) ** 2)
+    return np.where(err <= scale, err**2, 2 * scale * err - scale**2)
+
+
+def time_scale_clip(clip: MotionClip, max_speed: float) -> tuple[MotionClip, float]:
+    """Slow a clip down (scale its frame rate) so the scaled pelvis speed stays <= ``max_speed`` [m/s]
+    (0 = off, the paper's default: time is not rescaled). Returns (clip, factor <= 1 applied to time rate)."""
+    if max_speed <= 0:
+        return clip, 1.0
+    c = clip.full()
+    ok = c.valid[:, KP["pelvis"]]
+    if ok.sum() < 2:
+        return clip, 1.0
+    pel = c.pos[ok, KP["pelvis"], :2].astype(float)
+    t = np.flatnonzero(ok) / c.fps
+    speed = float(np.linalg.norm(pel[-1] - pel[0]) / max(t[-1] - t[0], 1e-9))
+    leg = np.linalg.norm(c.pos[ok, KP["l_hip"]] - c.pos[ok, KP["l_ankle"]], axis=1)
+    speed *= _DIGIT_LEG / float(np.median(leg))
+    if speed <= max_speed:
+        return clip, 1.0
+    f = max_speed / speed
+    return dataclasses.replace(clip, fps=clip.fps * f, meta=dict(clip.meta, time_scale=f)), f
+
+
+def _block_tridiag_solve(D: np.ndarray, O: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Solve H x = g for a symmetric positive-definite block-tridiagonal H by block Cholesky (LAPACK potrf /
+    trsm / trsv per block; about 3x faster here than ``scipy.linalg.solveh_banded`` on the same matrix, whose
+    band of half-width 2n - 1 is mostly zero).
+
+    D (T, n, n) diagonal blocks, O (T-1, n, n) upper off-diagonal blocks H[t, t+1], g (T, n). Returns (T, n)."""
+    from scipy.linalg import blas, lapack
+
+    T, n = D.shape[:2]
+    L = np.empty_like(D)
+    W = np.empty((max(T - 1, 0), n, n))
+    z = np.empty((T, n))
+    S = D[0]
+    for t in range(T):
+        c, info = lapack.dpotrf(S, lower=1, clean=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"block {t} of the normal matrix is not positive definite")
+        L[t] = c
+        rhs = g[t] - W[t - 1].T @ z[t - 1] if t > 0 else g[t]
+        z[t] = blas.dtrsv(c, rhs, lower=1)
+        if t < T - 1:
+            W[t] = blas.dtrsm(1.0, c, O[t], lower=1)
+            S = D[t + 1] - W[t].T @ W[t]
+    x = np.empty((T, n))
+    for t in range(T - 1, -1, -1):
+        rhs = z[t] - W[t] @ x[t + 1] if t < T - 1 else z[t]
+        x[t] = blas.dtrsv(L[t], rhs, lower=1, trans=1)
+    return x
+
+
+def limit_blas_threads(n: int = 1) -> None:
+    """Set the OpenBLAS thread count of this process (the small dense products here are slowest when BLAS
+    threads fight over shared cores). A no-op where no OpenBLAS is loaded."""
+    import ctypes
+
+    import scipy.linalg  # noqa: F401 - load scipy's own OpenBLAS so it is limited too
+
+    try:
+        libs = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
+    except OSError:
+        return
+    for path in libs:
+        try:
+            h = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in (
+            "scipy_openblas_set_num_threads64_",
+            "scipy_openblas_set_num_threads",
+            "openblas_set_num_threads64_",
+            "openblas_set_num_threads",
+        ):
+            fn = getattr(h, name, None)
+            if fn is not None:
+                fn(int(n))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Observations (§6.7)
+def _quat_xyzw_to_wxyz(q):
+    return np.concatenate([q[..., 3:4], q[..., 0:3]], -1)
+
+
+def observations(rt: Retargeter, Q: np.ndarray, V: np.ndarray, window_s: float = 1.0) -> np.ndarray:
+    """(T, 49) SPEC §5 observations of a retargeted trajectory.
+
+    command: base velocity in the heading frame (vx, vy) and yaw rate, averaged over a centred window of
+    ``window_s`` (about one stride); gyro: base angular velocity (base frame, = the angular part of the twist);
+    projected gravity R_base^T (0, 0, -1); joint positions and velocities (motor-slot order).
+    """
+    from ntp_lite.motion import quat_wxyz_to_mat
+    from ntp_lite.sim import make_observation, projected_gravity, yaw_of
+
+    quat = _quat_xyzw_to_wxyz(Q[:, 3:7])
+    R = quat_wxyz_to_mat(quat)
+    v_world = np.einsum("tij,tj->ti", R, V[:, 0:3])
+    yaw = np.unwrap(yaw_of(quat))
+    c, s = np.cos(yaw), np.sin(yaw)
+    vx = c * v_world[:, 0] + s * v_world[:, 1]
+    vy = -s * v_world[:, 0] + c * v_world[:, 1]
+    yaw_rate = np.gradient(yaw) * rt.cfg.fps
+    from scipy.ndimage import uniform_filter1d
+
+    n = max(1, int(round(window_s * rt.cfg.fps)))
+    cmd = uniform_filter1d(np.stack([vx, vy, yaw_rate], -1), n, axis=0, mode="nearest")
+    return make_observation(cmd, V[:, 3:6], projected_gravity(quat), Q[:, rt.act_q], V[:, 6:])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Rendering
+def mujoco_qpos(q: np.ndarray) -> np.ndarray:
+    """(T, nq) MuJoCo qpos of a retargeted trajectory (:attr:`RetargetResult.q`, Pinocchio order; same joint
+    order, base quaternion reordered to w, x, y, z)."""
+    from ntp_lite.pinocchio_io import pinocchio_to_mujoco_q
+
+    return pinocchio_to_mujoco_q(np.asarray(q, float))
+
+
+def render_trajectory(
+    model,
+    qpos_seq: np.ndarray,
+    fps: float = 50.0,
+    video_fps: float = 25.0,
+    seconds: float | None = 2.0,
+    width: int = 160,
+    height: int = 120,
+    camera: str = "track",
+) -> np.ndarray:
+    """Frames (N, height, width, 3) uint8 of the robot posed at MuJoCo configurations ``qpos_seq`` (T, nq)
+    sampled at ``fps``: kinematics only (``mj_forward``, no physics), every ``fps / video_fps``-th frame, the
+    first ``seconds`` (None = all). Uses the model's ``camera`` if it has one, else a free camera following the
+    base. Needs an OpenGL backend (set ``MUJOCO_GL=egl`` headless before importing mujoco)."""
+    import mujoco
+
+    qpos_seq = np.asarray(qpos_seq, float)
+    if qpos_seq.ndim != 2 or qpos_seq.shape[1] != model.nq:
+        raise RetargetError(f"render_trajectory: qpos_seq shape {qpos_seq.shape}; expected (T, {model.nq})")
+    step = max(1, int(round(fps / video_fps)))
+    n = len(qpos_seq) if seconds is None else min(len(qpos_seq), int(round(seconds * fps)))
+    data = mujoco.MjData(model)
+    has_cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) >= 0
+    cam = None
+    if not has_cam:
+        cam = mujoco.MjvCamera()
+        cam.distance, cam.elevation, cam.azimuth = 3.0, -15.0, 120.0
+    frames = []
+    with mujoco.Renderer(model, height, width) as r:
+        for t in range(0, n, step):
+            data.qpos[:] = qpos_seq[t]
+            mujoco.mj_forward(model, data)
+            if has_cam:
+                r.update_scene(data, camera=camera)
+            else:
+                cam.lookat[:] = data.qpos[:3]
+                r.update_scene(data, camera=cam)
+            frames.append(r.render().copy())
+    return np.array(frames, np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Sources, filter, dataset
+@dataclass(frozen=True)
+class RetargetRunConfig:
+    """What ``retarget`` produces: source, clip count and length, sub-configs. ``jobs``: parallel workers."""
+
+    source: str = "synthetic"
+    clips: int = 24
+    clip_seconds: float = 10.0
+    shard_size: int = 8
+    jobs: int = 1
+    retarget: RetargetConfig = dataclasses.field(default_factory=RetargetConfig)
+
+    def __post_init__(self):
+        if self.source not in SOURCES:
+            raise ConfigError(
+                f"RetargetRunConfig.source: unknown source {self.source!r}; expected one of {SOURCES}"
+            )
+        if self.clips < 1:
+            raise ConfigError(f"RetargetRunConfig.clips: {self.clips!r}; expected >= 1")
+        if not (1.0 <= self.clip_seconds <= 120.0):
+            raise ConfigError(f"RetargetRunConfig.clip_seconds: {self.clip_seconds!r}; expected [1, 120] s")
+        if self.shard_size < 1 or self.jobs < 1:
+            raise ConfigError(
+                f"RetargetRunConfig.shard_size/jobs: {self.shard_size!r}/{self.jobs!r}; expected >= 1"
+            )
+
+    @classmethod
+    def default(cls) -> RetargetRunConfig:
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> RetargetRunConfig:
+        return cls(clips=2, clip_seconds=2.0, shard_size=2)
+
+    @classmethod
+    def paper(cls) -> RetargetRunConfig:
+        return cls(clips=200, retarget=RetargetConfig.paper())
+
+
+def source_clip(
+    source: str,
+    seed: int,
+    clip_seconds: float,
+    path: str | None = None,
+    trusted: bool = False,
+    index: int = 0,
+) -> tuple[MotionClip, MotionClip | None]:
+    """The clip a run of ``source`` retargets for ``seed``: (clip, clean clip for the video stream or None)."""
+    from ntp_lite import motion as M
+
+    if source in ("synthetic", "video"):
+        cfg = dataclasses.replace(M.GaitConfig.default(), duration_s=clip_seconds)
+        clean = M.synthesize_gait(cfg, seed=seed)
+        if source == "synthetic":
+            return clean, None
+        return M.emulate_video(clean, M.VideoNoiseConfig.default(), seed=seed + 1), clean
+    if source == "deepmimic":
+        name = M.DEEPMIMIC_CLIPS[index % 2]
+        probe = M.load_deepmimic(name, strides=1)
+        strides = max(1, int(np.ceil(clip_seconds / probe.duration)))
+        return M.load_deepmimic(name, strides=strides), None
+    if path is None:
+        raise ConfigError(f"source {source!r} needs --path FILE")
+    loader = {
+        "bvh": lambda p: M.load_bvh(p),
+        "amass": lambda p: M.load_amass(p, trusted=trusted),
+        "phalp": lambda p: M.load_phalp(p, trusted=trusted),
+    }[source]
+    return loader(path), None
+
+
+def keep_clip(metrics: dict, source: str, cfg: RetargetConfig) -> bool:
+    """The paper's filter by optimisation cost (§6.8). MoCap / synthetic: mean keypoint error <= cap and no
+    bound violations. Video: normalised cost <= ``video_max_cost`` and error <= ``video_max_error_m``."""
+    err = metrics["mean_keypoint_error_cm"] / 100
+    if not np.isfinite(err):
+        return False
+    if source in ("video", "phalp"):
+        return (
+            metrics["cost_normalised"] <= cfg.video_max_cost
+            and err <= cfg.video_max_error_m
+            and metrics["limit_violations"] == 0
+        )
+    return err <= cfg.mocap_max_error_m and metrics["limit_violations"] == 0
+
+
+def task_of(source: str) -> str:
+    return {"synthetic": "synthetic", "video": "video", "phalp": "video"}.get(source, "mocap")
+
+
+def make_episode_from(
+    rt: Retargeter, clip: MotionClip, source: str, seed: int, clean: MotionClip | None = None
+):
+    """Retarget ``clip`` and return (Episode or None if filtered out, per-clip record)."""
+    from ntp_lite.dataset import Episode
+
+    t0 = time.perf_counter()
+    try:
+        res = rt.retarget(clip)
+    except (RetargetError, MotionError) as e:
+        return None, {"seed": int(seed), "origin": clip.origin, "kept": False, "error": str(e)}
+    secs = time.perf_counter() - t0
+    met = res.metrics
+    if clean is not None:  # the video stream: robot vs the clean (noise-free) scaled targets
+        try:
+            tc = scale_targets(clean, rt.cfg.fps)
+            n = min(len(tc.points), len(res.points))
+            # root-relative (hip midpoint): the emulated camera shifts and scales the whole trajectory
+            a = res.points[:n] - 0.5 * (res.points[:n, 0:1] + res.points[:n, 1:2])
+            b = tc.points[:n] - 0.5 * (tc.points[:n, 0:1] + tc.points[:n, 1:2])
+            e = np.linalg.norm(a - b, axis=2)
+            met["clean_keypoint_error_cm"] = float(100 * e[tc.point_valid[:n]].mean())
+        except RetargetError:
+            pass
+    kept = keep_clip(met, source, rt.cfg)
+    rec = {
+        "seed": int(seed),
+        "origin": clip.origin,
+        "kept": bool(kept),
+        "seconds": secs,
+        "kind": clip.meta.get("kind"),
+        **{k: v for k, v in met.items() if k != "cost_history"},
+    }
+    if not kept:
+        return None, rec
+    obs = observations(rt, res.q, res.qd)
+    T = len(obs)
+    meta = {
+        "origin": clip.origin,
+        "seed": int(seed),
+        "source_fps": float(clip.fps),
+        "retarget_cost": met["cost_normalised"],
+        "kp_err_mean_m": met["mean_keypoint_error_cm"] / 100,
+        "foot_skate_cm_per_step": met["foot_slide_cm_per_step"],
+        "penetration_max_m": met["penetration_max_cm"] / 100,
+        "limit_violations": met["limit_violations"],
+        "licence": str(clip.meta.get("licence", "unknown")),
+        "fell": False,
+        "command_schedule": clip.meta.get("command_schedule"),
+        "retarget_metrics": {k: (round(v, 6) if isinstance(v, float) else v) for k, v in met.items()},
+    }
+    ep = Episode(
+        obs=obs,
+        action=np.zeros((T, 20), np.float32),
+        has_action=np.zeros(T, bool),
+        task=task_of(source),
+        meta=meta,
+    )
+    return ep, rec
+
+
+class _ClipJob:
+    """Picklable ``make_episode(seed)`` for ``ntp_lite.dataset.generate``; logs every clip (kept or not)."""
+
+    def __init__(self, run_cfg: RetargetRunConfig, log_dir: Path, path: str | None, trusted: bool):
+        self.run_cfg, self.log_dir, self.path, self.trusted = run_cfg, Path(log_dir), path, trusted
+        self._rt = None
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_rt"} | {"_rt": None}
+
+    def __call__(self, seed: int):
+        if self._rt is None:
+            self._rt = Retargeter(self.run_cfg.retarget)
+        index = int(seed) % 2
+        clip, clean = source_clip(
+            self.run_cfg.source,
+            int(seed) % (2**31),
+            self.run_cfg.clip_seconds,
+            self.path,
+            self.trusted,
+            index,
+        )
+        ep, rec = make_episode_from(self._rt, clip, self.run_cfg.source, seed, clean)
+        atomic_write_text(self.log_dir / f"clip-{seed}.json", json.dumps(rec, sort_keys=True) + "\n")
+        return ep
+
+
+def run(
+    run_cfg: RetargetRunConfig,
+    out: str | Path,
+    seed: int = 0,
+    path: str | None = None,
+    trusted: bool = False,
+    progress: bool = False,
+) -> dict:
+    """Retarget ``run_cfg.clips`` clips of ``run_cfg.source`` into an obs-only dataset under ``out``; returns the
+    metrics dict of the CLI (SPEC §6) plus per-source statistics. File sources retarget the one file."""
+    from ntp_lite.dataset import generate
+
+    out = Path(out)
+    n = 1 if run_cfg.source in ("bvh", "amass", "phalp") else run_cfg.clips
+    h = config_hash(run_cfg, {"seed": seed, "path": str(path)})
+    root = out / "retarget" / f"{run_cfg.source}-{h}"
+    log_dir = root / "meta" / "ntp_retarget"
+    job = _ClipJob(dataclasses.replace(run_cfg, clips=n), log_dir, path, trusted)
+    t0 = time.perf_counter()
+    res = generate(
+        root,
+        job,
+        n,
+        seed=seed,
+        config={"retarget_run": to_dict(run_cfg), "path": str(path)},
+        shard_size=run_cfg.shard_size,
+        jobs=run_cfg.jobs,
+        progress=progress,
+    )
+    wall = time.perf_counter() - t0
+    recs = [json.loads(p.read_text()) for p in sorted(log_dir.glob("clip-*.json"))]
+    wanted = {int(r["seed"]) for r in res.records}
+    recs = [r for r in recs if int(r["seed"]) in wanted] if wanted else recs
+    return summarize(recs, root, wall)
+
+
+def summarize(recs: list[dict], root: Path | str, wall_s: float | None = None) -> dict:
+    """CLI metrics from per-clip records: counts, errors before / after the filter, violations, throughput."""
+    ok = [r for r in recs if "mean_keypoint_error_cm" in r]
+    kept = [r for r in ok if r["kept"]]
+
+    def mean(rs, k):
+        v = [r[k] for r in rs if k in r and r[k] is not None and np.isfinite(r[k])]
+        return float(np.mean(v)) if v else None
+
+    frames = sum(r["frames"] for r in ok)
+    secs = sum(r["seconds"] for r in ok)
+    out = {
+        "clips": len(recs),
+        "kept": len(kept),
+        "kept_fraction": len(kept) / max(len(recs), 1),
+        "mean_keypoint_error_cm": mean(ok, "mean_keypoint_error_cm"),
+        "mean_keypoint_error_cm_kept": mean(kept, "mean_keypoint_error_cm"),
+        "legs_keypoint_error_cm": mean(ok, "legs_keypoint_error_cm"),
+        "arms_keypoint_error_cm": mean(ok, "arms_keypoint_error_cm"),
+        "limit_violations": int(sum(r["limit_violations"] for r in ok)),
+        "integration_residual_max": max((r["integration_residual_max"] for r in ok), default=None),
+        "foot_slide_cm_per_step": mean(ok, "foot_slide_cm_per_step"),
+        "source_foot_slide_cm_per_step": mean(ok, "source_foot_slide_cm_per_step"),
+        "penetration_max_cm": max((r["penetration_max_cm"] for r in ok), default=None),
+        "penetration_mean_cm": mean(ok, "penetration_mean_cm"),
+        "cost_normalised_mean": mean(ok, "cost_normalised"),
+        "frames_per_second": frames / secs if secs > 0 else None,
+        "failed": len(recs) - len(ok),
+        "dataset": str(root),
+    }
+    if any("clean_keypoint_error_cm" in r for r in ok):
+        out["clean_keypoint_error_cm"] = mean(ok, "clean_keypoint_error_cm")
+        out["clean_keypoint_error_cm_kept"] = mean(kept, "clean_keypoint_error_cm")
+    if wall_s is not None:
+        out["wall_seconds"] = wall_s
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def add_cli_arguments(parser) -> None:
+    parser.add_argument(
+        "--source", choices=SOURCES, default="synthetic", help="motion source (default synthetic)"
+    )
+    parser.add_argument("--path", default=None, help="input file for bvh / amass / phalp")
+    parser.add_argument("--clips", type=int, default=None, help="number of clips (default: the preset's)")
+    parser.add_argument(
+        "--clip-seconds", type=float, default=None, help="clip length [s] (default: the preset's)"
+    )
+    parser.add_argument("--jobs", type=int, default=1, help="parallel workers (default 1)")
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="allow loading pickle-based inputs (PHALP .pkl): only for files you trust",
+    )
+
+
+def run_cli(args) -> dict:
+    cfg = for_preset(RetargetRunConfig, args.preset)
+    over = {"source": args.source, "jobs": args.jobs}
+    if args.clips is not None:
+        over["clips"] = args.clips
+    if args.clip_seconds is not None:
+        over["clip_seconds"] = args.clip_seconds
+    cfg = dataclasses.replace(cfg, **over)
+    return run(cfg, args.out, seed=args.seed, path=args.path, trusted=args.trust_pickle)

@@ -1,0 +1,566 @@
+"""Training by masked next-token prediction (paper §3; notebook 05; ``python -m ntp_lite train``).
+
+``train(cfg, datasets, workdir)`` fits the transformer of :mod:`ntp_lite.model` to the windows of
+:mod:`ntp_lite.tokens`: AdamW, linear warm-up then cosine decay, gradient clipping. Joint training (default) uses
+every episode from the start; staged training first pre-trains on observation prediction over all episodes, then
+fine-tunes with actions on the complete ones (paper "Joint training").
+
+Validation is episode-level: held-out teacher episodes (episodes marked ``split = "val"`` in the dataset when
+there are any), else held-out episodes of any complete source. Its metric is the paper's prediction error: the
+next-token MSE of the state plus that of the action, summed, in normalised units.
+
+Reliability: the batch of step ``s`` is drawn from ``seed`` and ``s`` alone, and every checkpoint holds the
+weights, the AdamW moments and the step, so a run killed and resumed ends with the same weights as one that ran
+through (CPU, same thread count). Artifacts: ``model.safetensors`` (weights; config and normalisation statistics
+as JSON metadata), ``train_state.safetensors`` (for resuming), ``log.csv``, ``config.json``, ``metrics.json``.
+Under ``torchrun`` each process takes a slice of every batch (gloo on CPU, NCCL on CUDA); gradients and the input
+BatchNorm statistics are summed across processes, so the result matches one process up to float rounding.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ntp_lite.config import (
+    ConfigError,
+    atomic_write_bytes,
+    atomic_write_text,
+    config_hash,
+    for_preset,
+    to_dict,
+    write_config_json,
+)
+from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
+from ntp_lite.policy import CHECKPOINT_FORMAT, CHECKPOINT_META_KEY
+from ntp_lite.tokens import EpisodeWindows, Normalizer, prediction_errors
+
+DEVICES = ("auto", "cpu", "cuda")
+LOG_FIELDS = ("step", "stage", "lr", "train_loss", "val_prediction_error", "val_state_error", "val_action_error",
+              "samples_per_second", "elapsed_s")
+
+
+class TrainError(ValueError):
+    """Training data or a checkpoint do not fit the run; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run (the data aside). Stored beside every checkpoint."""
+
+    model: ModelConfig = field(default_factory=ModelConfig.default)
+    steps: int = 4000  # optimizer steps (the whole run, both stages when staged)
+    batch_size: int = 64  # windows per step (global: split across torchrun processes)
+    lr: float = 1e-3  # peak learning rate
+    min_lr_ratio: float = 0.1  # cosine decays to lr * min_lr_ratio
+    warmup_steps: int = 200  # linear warm-up (restarted for the fine-tuning stage)
+    weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, the mask token)
+    betas: tuple[float, float] = (0.9, 0.95)
+    grad_clip: float = 1.0  # max global gradient norm; 0 disables
+    staged: bool = False  # False: joint training; True: pre-train on observations, then fine-tune with actions
+    pretrain_fraction: float = 0.5  # share of the steps spent pre-training when staged
+    val_fraction: float = 0.1  # share of the validation pool's episodes held out (0: no validation)
+    val_max_windows: int = 4096  # validation windows (a fixed, seeded subset when there are more)
+    seed: int = 0
+    device: str = "auto"  # "auto" = CUDA when present, else CPU
+    threads: int = 0  # torch CPU threads per process; 0 = min(2, cores), one each under torchrun. Tiny models
+    #                   run fastest on one thread (more only adds synchronisation, badly so on a busy machine)
+    log_interval: int = 50
+    eval_interval: int = 500
+    ckpt_interval: int = 500
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, ModelConfig):
+            raise ConfigError(f"TrainConfig.model: expected a ModelConfig, got {type(self.model).__name__}")
+        for name in ("steps", "batch_size", "log_interval", "eval_interval", "ckpt_interval", "val_max_windows"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"TrainConfig.{name}: expected a positive int, got {v!r}")
+        for name in ("warmup_steps", "threads", "seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ConfigError(f"TrainConfig.{name}: expected an int >= 0, got {v!r}")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise ConfigError(f"TrainConfig.lr: expected > 0, got {self.lr!r}")
+        for name, lo, hi in (("min_lr_ratio", 0.0, 1.0), ("val_fraction", 0.0, 0.9),
+                             ("pretrain_fraction", 0.0, 1.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and lo <= v <= hi):
+                raise ConfigError(f"TrainConfig.{name}: expected {lo} <= value <= {hi}, got {v!r}")
+        if self.weight_decay < 0 or self.grad_clip < 0:
+            raise ConfigError(f"TrainConfig.weight_decay/grad_clip: expected >= 0, got {self.weight_decay!r}, "
+                              f"{self.grad_clip!r}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ConfigError(f"TrainConfig.betas: expected two values in [0, 1), got {self.betas!r}")
+        if self.device not in DEVICES:
+            raise ConfigError(f"TrainConfig.device: unknown device {self.device!r}; expected one of {DEVICES}")
+
+    @classmethod
+    def default(cls) -> TrainConfig:
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> TrainConfig:
+        """Seconds on a laptop core: for tests and notebooks."""
+        return cls(model=ModelConfig.tiny(), steps=60, batch_size=16, warmup_steps=5, lr=3e-3, log_interval=10,
+                   eval_interval=30, ckpt_interval=30, val_max_windows=256, threads=1)
+
+    @classmethod
+    def paper(cls) -> TrainConfig:
+        """The paper's model at the largest budget that is sensible for a study run (CUDA when present)."""
+        return cls(model=ModelConfig.paper(), steps=20000, batch_size=256, warmup_steps=500, lr=1e-3,
+                   eval_interval=1000, ckpt_interval=1000, log_interval=100)
+
+    def replace(self, **changes) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    steps: int
+    train_loss: float
+    val_prediction_error: float | None  # state + action MSE (normalised units), summed; None without actions
+    val_state_error: float | None
+    val_action_error: float | None
+    samples_per_second: float
+    checkpoint: str
+    workdir: str
+    log: str
+    n_params: int
+    train_episodes: int
+    val_episodes: int
+    val_source: str  # which episodes validation uses
+    complete: bool  # False when stopped early by ``stop_after``
+    reused: bool = False
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# --- learning-rate schedule -----------------------------------------------------------------------------------
+def stage_bounds(cfg: TrainConfig) -> list[tuple[str, int, int]]:
+    """[(stage, first_step, end_step)]: one "joint" stage, or "pretrain" then "finetune"."""
+    if not cfg.staged:
+        return [("joint", 0, cfg.steps)]
+    n_pre = min(cfg.steps - 1, max(1, round(cfg.pretrain_fraction * cfg.steps)))
+    return [("pretrain", 0, n_pre), ("finetune", n_pre, cfg.steps)]
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up to ``lr``, then cosine to ``lr * min_lr_ratio``, restarted at each stage."""
+    for _, lo, hi in stage_bounds(cfg):
+        if lo <= step < hi:
+            s, n = step - lo, hi - lo
+            warm = min(cfg.warmup_steps, max(n - 1, 0))
+            if s < warm:
+                return cfg.lr * (s + 1) / warm
+            frac = (s - warm) / max(n - warm, 1)
+            return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * frac)))
+    return cfg.lr * cfg.min_lr_ratio
+
+
+def stage_at(cfg: TrainConfig, step: int) -> str:
+    return next(name for name, lo, hi in stage_bounds(cfg) if lo <= step < hi)
+
+
+# --- data -----------------------------------------------------------------------------------------------------
+def _open(datasets) -> list:
+    from ntp_lite.dataset import TrajectoryDataset, open_dataset
+
+    if isinstance(datasets, (str, Path, TrajectoryDataset)):
+        datasets = [datasets]
+    return [d if isinstance(d, TrajectoryDataset) else open_dataset(d) for d in datasets]
+
+
+def _check_dims(datasets, mcfg: ModelConfig) -> None:
+    for ds in datasets:
+        for i, e in enumerate(ds.episodes):
+            for name, arr, want in (("observation.state", e.obs, mcfg.obs_dim), ("action", e.action,
+                                                                                mcfg.action_dim)):
+                if arr.shape[-1] != want:
+                    raise TrainError(f"{ds.root}: episode {i}: field {name!r} has {arr.shape[-1]} values per "
+                                     f"frame, the model expects {want}")
+
+
+def split_episodes(datasets, cfg: TrainConfig) -> tuple[list, list, str]:
+    """Episode-level split -> (train episodes, validation episodes, description of the validation pool)."""
+    episodes = [e for ds in datasets for e in ds.episodes if e.meta.get("split") != "test"]
+    complete = [i for i, e in enumerate(episodes) if bool(np.all(e.has_action))]
+    teacher = [i for i in complete if episodes[i].task == "teacher"]
+    pool, source = (teacher, "teacher") if teacher else (complete, "complete")
+    marked = [i for i in pool if episodes[i].meta.get("split") == "val"]
+    if marked:
+        val = marked
+        source += " (split=val)"
+    elif cfg.val_fraction > 0 and len(pool) >= 2:
+        n_val = min(len(pool) - 1, max(1, round(cfg.val_fraction * len(pool))))
+        rng = np.random.default_rng([cfg.seed, 7])
+        val = sorted(int(i) for i in rng.choice(pool, size=n_val, replace=False))
+    else:
+        val, source = [], "none"
+    held = set(val)
+    train = [e for i, e in enumerate(episodes) if i not in held]
+    return train, [episodes[i] for i in val], source
+
+
+def _data_id(datasets) -> list:
+    return [{"root": str(Path(ds.root).resolve()), "episodes": len(ds), "frames": ds.num_frames} for ds in datasets]
+
+
+# --- checkpoints ----------------------------------------------------------------------------------------------
+def _save_safetensors(path: Path, tensors: dict, metadata: dict) -> Path:
+    """One metadata entry (``ntp_lite``: sorted-key JSON): safetensors writes several in a random order, and
+    the same run must give the same bytes."""
+    from safetensors.torch import save
+
+    tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+    blob = json.dumps(metadata, sort_keys=True, separators=(",", ":"))
+    return atomic_write_bytes(path, save(tensors, metadata={CHECKPOINT_META_KEY: blob}))
+
+
+def _load_safetensors(path: Path) -> tuple[dict, dict]:
+    from ntp_lite.policy import read_safetensors
+
+    return read_safetensors(path)
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict, list]:
+    sd = opt.state_dict()
+    tensors = {f"optim.{i}.{k}": v for i, st in sd["state"].items() for k, v in st.items()
+               if isinstance(v, torch.Tensor)}
+    return tensors, sd["param_groups"]
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict, groups: list) -> None:
+    state: dict = {}
+    for key, v in tensors.items():
+        if key.startswith("optim."):
+            _, i, k = key.split(".", 2)
+            state.setdefault(int(i), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": groups})
+
+
+def save_checkpoint(workdir: Path, model: NTPTransformer, opt, normalizer: Normalizer, cfg: TrainConfig,
+                    step: int, run_hash: str, extra: dict | None = None) -> Path:
+    """``model.safetensors`` (deployable) and ``train_state.safetensors`` (weights + AdamW state, for resuming)."""
+    meta = {"format": CHECKPOINT_FORMAT, "model_config": to_dict(cfg.model), "train_config": to_dict(cfg),
+            "stats": json.loads(normalizer.to_json()), "step": step, "config_hash": run_hash, **(extra or {})}
+    weights = {k: v for k, v in model.state_dict().items()}
+    otensors, groups = _optimizer_tensors(opt)
+    _save_safetensors(workdir / "train_state.safetensors", {**{f"model.{k}": v for k, v in weights.items()},
+                                                            **otensors}, {**meta, "param_groups": groups})
+    return _save_safetensors(workdir / "model.safetensors", weights, meta)
+
+
+# --- evaluation -----------------------------------------------------------------------------------------------
+@torch.no_grad()
+def evaluate(model: NTPTransformer, windows: EpisodeWindows, idx: np.ndarray, device, batch_size: int = 512
+             ) -> dict[str, float | None]:
+    """The paper's prediction error on windows ``idx``: state MSE + action MSE (normalised units)."""
+    was_training = model.training
+    model.eval()
+    tot = {"state_sq": 0.0, "state_n": 0.0, "action_sq": 0.0, "action_n": 0.0}
+    for lo in range(0, len(idx), batch_size):
+        b = windows.batch(idx[lo:lo + batch_size]).to(device)
+        pred, _ = model(*b.inputs())
+        for k, v in prediction_errors(pred, b, model.cfg).items():
+            tot[k] += float(v)
+    model.train(was_training)
+    state = tot["state_sq"] / tot["state_n"] if tot["state_n"] else None
+    action = tot["action_sq"] / tot["action_n"] if tot["action_n"] else None
+    both = state + action if state is not None and action is not None else None
+    return {"val_prediction_error": both, "val_state_error": state, "val_action_error": action}
+
+
+# --- distributed ----------------------------------------------------------------------------------------------
+def _dist_setup(device_kind: str) -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def _all_reduce(t: torch.Tensor, world: int) -> torch.Tensor:
+    if world > 1:
+        torch.distributed.all_reduce(t)
+    return t
+
+
+# --- the loop -------------------------------------------------------------------------------------------------
+def _resolve_device(cfg: TrainConfig) -> torch.device:
+    if cfg.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("TrainConfig.device: 'cuda' requested but CUDA is not available")
+    return torch.device(cfg.device)
+
+
+def _read_log(path: Path, upto: int) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=LOG_FIELDS, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = False, stop_after: int | None = None,
+          progress: bool | None = None) -> TrainResult:
+    """Train on ``datasets`` (TrajectoryDataset objects or dataset folders), writing into ``workdir``.
+
+    ``resume``: continue from ``workdir/train_state.safetensors`` if present. ``stop_after``: stop once that many
+    steps are done (a checkpoint is written): a deliberate "kill" for resume tests. A workdir that already holds
+    the finished run of this exact config and data is reused. ``progress``: tqdm bar (None: only on a terminal).
+    """
+    workdir = Path(workdir)
+    datasets = _open(datasets)
+    mcfg = cfg.model
+    _check_dims(datasets, mcfg)
+    run_hash = config_hash(cfg, _data_id(datasets))
+    metrics_path = workdir / "metrics.json"
+    if not resume and stop_after is None and metrics_path.is_file():
+        done = json.loads(metrics_path.read_text())
+        if done.get("config_hash") == run_hash and done.get("complete"):
+            done.pop("config_hash")
+            return TrainResult(**{**done, "reused": True})
+
+    train_eps, val_eps, val_source = split_episodes(datasets, cfg)
+    if not any(bool(np.any(e.has_action)) for e in train_eps):
+        raise TrainError(f"{[str(d.root) for d in datasets]}: field 'has_action': no training episode has "
+                         f"actions; the model needs at least one complete (teacher) episode")
+    normalizer = Normalizer.from_episodes(train_eps)
+    win = EpisodeWindows(train_eps, mcfg, normalizer)
+    complete_eps = [e for e in train_eps if bool(np.any(e.has_action))]
+    win_ft = EpisodeWindows(complete_eps, mcfg, normalizer) if cfg.staged else win
+    val_win = EpisodeWindows(val_eps, mcfg, normalizer)
+    val_idx = np.arange(len(val_win))
+    if len(val_idx) > cfg.val_max_windows:
+        val_idx = np.sort(np.random.default_rng([cfg.seed, 11]).choice(val_idx, cfg.val_max_windows, False))
+    if len(win) == 0:
+        raise TrainError(f"{[str(d.root) for d in datasets]}: episodes are too short to make a window "
+                         f"(need at least 2 frames)")
+
+    device = _resolve_device(cfg)
+    rank, world = _dist_setup(device.type)
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    if cfg.batch_size % world:
+        raise ConfigError(f"TrainConfig.batch_size: {cfg.batch_size} does not split over {world} processes")
+    prev_threads, prev_det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(cfg.threads or (1 if world > 1 else max(1, min(2, os.cpu_count() or 1))))
+    if device.type == "cpu":
+        torch.use_deterministic_algorithms(True)
+    try:
+        return _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device, rank, world, run_hash,
+                           resume, stop_after, progress, len(train_eps), len(val_eps), val_source)
+    finally:
+        torch.set_num_threads(prev_threads)
+        torch.use_deterministic_algorithms(prev_det)
+
+
+def _param_groups(model: NTPTransformer, weight_decay: float) -> list[dict]:
+    decay = [p for n, p in model.named_parameters() if p.dim() >= 2]
+    no_decay = [p for n, p in model.named_parameters() if p.dim() < 2]
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device, rank, world, run_hash, resume,
+                stop_after, progress, n_train_eps, n_val_eps, val_source) -> TrainResult:
+    from tqdm.auto import tqdm
+
+    torch.manual_seed(cfg.seed)
+    model = NTPTransformer(cfg.model).to(device)
+    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas, foreach=False)
+    start = 0
+    state_path, log_path = workdir / "train_state.safetensors", workdir / "log.csv"
+    if resume and state_path.is_file():
+        tensors, meta = _load_safetensors(state_path)
+        if meta.get("config_hash") != run_hash:
+            raise TrainError(f"{state_path}: field 'config_hash' is {meta.get('config_hash')!r}, this run is "
+                             f"{run_hash!r}: the checkpoint belongs to another config or data")
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        _load_optimizer(opt, tensors, meta["param_groups"])
+        start = int(meta["step"])
+    if rank == 0:
+        workdir.mkdir(parents=True, exist_ok=True)
+        write_config_json(workdir / "config.json", train=cfg)
+    rows = _read_log(log_path, start) if start else []
+    end = cfg.steps if stop_after is None else min(cfg.steps, max(stop_after, start))
+    model.train()
+    train_time, samples, last_loss = 0.0, 0, float("nan")
+    val: dict = {"val_prediction_error": None, "val_state_error": None, "val_action_error": None}
+    quiet = rank != 0 or progress is False
+    bar = tqdm(total=cfg.steps, initial=start, desc="train", dynamic_ncols=True,
+               disable=True if quiet else (None if progress is None else False))
+    t_run = time.perf_counter()
+    step = start
+    for step in range(start, end):
+        t0 = time.perf_counter()
+        stage = stage_at(cfg, step)
+        lr = learning_rate(cfg, step)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        w = win_ft if stage == "finetune" else win
+        idx = np.random.default_rng([cfg.seed, step]).integers(0, len(w), cfg.batch_size)
+        b = w.batch(idx[rank::world], predict_actions=stage != "pretrain").to(device)
+        torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)  # dropout stream: a function of the step
+        pred, _ = model(*b.inputs())
+        m = b.loss_mask
+        diff = torch.where(m, pred - b.targets, torch.zeros((), device=device))
+        sq = diff.pow(2).sum()
+        count = _all_reduce(m.sum().to(torch.float32), world).clamp_min(1)
+        loss = sq / count  # the global batch's masked mean (paper eq. 3), whatever the process count
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if world > 1:
+            for p in model.parameters():
+                if p.grad is not None:
+                    torch.distributed.all_reduce(p.grad)
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        last_loss = float(_all_reduce(loss.detach().clone(), world))
+        train_time += time.perf_counter() - t0
+        samples += cfg.batch_size
+        done = step + 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{last_loss:.4f}", stage=stage)
+        is_last = done == end
+        if rank == 0 and (done % cfg.eval_interval == 0 or is_last) and len(val_idx):
+            val = evaluate(model, val_win, val_idx, device)
+        if rank == 0 and (done % cfg.log_interval == 0 or is_last):
+            rows.append({"step": done, "stage": stage, "lr": f"{lr:.6g}", "train_loss": f"{last_loss:.6g}",
+                         **{k: "" if v is None else f"{v:.6g}" for k, v in val.items()},
+                         "samples_per_second": f"{samples / max(train_time, 1e-9):.1f}",
+                         "elapsed_s": f"{time.perf_counter() - t_run:.2f}"})
+        if rank == 0 and (done % cfg.ckpt_interval == 0 or is_last):
+            save_checkpoint(workdir, model, opt, normalizer, cfg, done, run_hash)
+            _write_log(log_path, rows)
+    bar.close()
+    done = end
+    if start == end and rank == 0:  # nothing left to do: report the checkpoint as it is
+        val = evaluate(model, val_win, val_idx, device) if len(val_idx) else val
+    if world > 1:  # every process reports rank 0's validation numbers
+        box = [val]
+        torch.distributed.broadcast_object_list(box, src=0)
+        val = box[0]
+    result = TrainResult(steps=done, train_loss=last_loss, **val,
+                         samples_per_second=samples / train_time if train_time else 0.0,
+                         checkpoint=str(workdir / "model.safetensors"), workdir=str(workdir), log=str(log_path),
+                         n_params=model.num_parameters(), train_episodes=n_train_eps, val_episodes=n_val_eps,
+                         val_source=val_source, complete=done == cfg.steps)
+    if rank == 0 and result.complete:
+        atomic_write_text(workdir / "metrics.json",
+                          json.dumps({**result.to_dict(), "config_hash": run_hash}, indent=2, sort_keys=True))
+    return result
+
+
+@torch.no_grad()
+def mask_token_summary(model: NTPTransformer, windows: EpisodeWindows, n: int = 512, seed: int = 0) -> dict:
+    """What the mask token learned (notebook 05), on up to ``n`` windows of complete episodes.
+
+    ``mask_norm`` / ``action_norm``: size of [M] and of a typical real action after the input BatchNorm;
+    ``cosine_to_mean_action``: direction of [M] against the mean normalised action; ``action_error_real`` and
+    ``action_error_masked``: action MSE when the previous actions are given vs all replaced by [M]."""
+    model.eval()
+    rows = np.flatnonzero(windows.has[windows.ends])
+    idx = np.random.default_rng(seed).choice(rows, size=min(n, len(rows)), replace=False) if len(rows) else rows
+    b = windows.batch(np.sort(idx))
+    acts = model.bn_act(b.prev_action, b.prev_has)[b.prev_has]
+    mean = acts.mean(0)
+    tok = model.mask_token
+    errs = {}
+    for name, has in (("real", b.prev_has), ("masked", torch.zeros_like(b.prev_has))):
+        pred, _ = model(b.obs, b.prev_action, has, b.valid)
+        e = prediction_errors(pred, b, model.cfg)
+        errs[f"action_error_{name}"] = float(e["action_sq"] / e["action_n"].clamp_min(1))
+    return {"mask_norm": float(tok.norm()), "action_norm": float(acts.norm(dim=-1).mean()),
+            "cosine_to_mean_action": float(torch.nn.functional.cosine_similarity(tok, mean, dim=0)),
+            "windows": int(len(idx)), **errs}
+
+
+def load_model(path: str | Path, device="cpu") -> tuple[NTPTransformer, Normalizer]:
+    """Weights and statistics from ``model.safetensors`` (see :func:`ntp_lite.policy.load_checkpoint`)."""
+    from ntp_lite.policy import load_checkpoint
+
+    model, normalizer, _ = load_checkpoint(path, device)
+    return model, normalizer
+
+
+def check_data_fits(checkpoint: str | Path, datasets) -> None:
+    """Raise :class:`TrainError` if ``datasets`` do not have the checkpoint's observation/action sizes."""
+    model, _ = load_model(checkpoint)
+    try:
+        _check_dims(_open(datasets), model.cfg)
+    except TrainError as e:
+        raise TrainError(f"{e} (checkpoint {checkpoint})") from None
+
+
+# --- CLI ------------------------------------------------------------------------------------------------------
+def add_cli_arguments(parser) -> None:
+    parser.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folder(s)")
+    parser.add_argument("--steps", type=int, default=None, help="optimizer steps (default: the preset's)")
+    parser.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
+    parser.add_argument("--stop-after", type=int, default=None, metavar="N",
+                        help="stop after N steps (checkpointed), e.g. to split a run in two")
+    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--lr", type=float, default=None)
+    parser.add_argument("--device", default=None, help="auto | cpu | cuda")
+    parser.add_argument("--size", default=None, help="model size: small | medium | large (paper 1M/2M/8M)")
+    parser.add_argument("--context", type=int, default=None, help="context K in steps (16, 32, 48 in the paper)")
+    parser.add_argument("--layout", default=None, help="token layout: concat | separate")
+    parser.add_argument("--alignment", default=None, help="aligned | nonaligned")
+    parser.add_argument("--loss", default=None, help="state_action | action_only")
+    parser.add_argument("--staged", action="store_true", help="pre-train on observations, then fine-tune")
+
+
+def config_from_args(args) -> TrainConfig:
+    cfg = for_preset(TrainConfig, args.preset)
+    mcfg = cfg.model
+    if args.size is not None:
+        mcfg = ModelConfig.sized(args.size, context=mcfg.context, token_layout=mcfg.token_layout,
+                                 alignment=mcfg.alignment, loss=mcfg.loss, dropout=mcfg.dropout)
+    model_changes = {k: v for k, v in (("context", args.context), ("token_layout", args.layout),
+                                       ("alignment", args.alignment), ("loss", args.loss)) if v is not None}
+    mcfg = mcfg.replace(**model_changes)
+    changes = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
+                                 ("device", args.device)) if v is not None}
+    if args.staged:
+        changes["staged"] = True
+    if "steps" in changes:  # keep evaluation and checkpoints inside a shortened run
+        n = changes["steps"]
+        changes.update(eval_interval=min(cfg.eval_interval, n), ckpt_interval=min(cfg.ckpt_interval, n),
+                       log_interval=min(cfg.log_interval, n), warmup_steps=min(cfg.warmup_steps, max(n // 10, 0)))
+    return cfg.replace(model=mcfg, seed=args.seed, **changes)
+
+
+def run_cli(args) -> dict:
+    cfg = config_from_args(args)
+    datasets = _open(args.data)
+    workdir = Path(args.out) / f"train-{config_hash(cfg, _data_id(datasets))}"
+    r = train(cfg, datasets, workdir, resume=args.resume, stop_after=args.stop_after)
+    return r.to_dict()
+
+
+__all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "train", "evaluate", "learning_rate",
+           "split_episodes", "save_checkpoint", "load_model", "check_data_fits", "masked_mse", "mask_token_summary"]

@@ -1,0 +1,41 @@
+"""``python -m ntp_lite STAGE``: the JSON-last-line contract (SPEC §6). This part: the ``robot`` stage."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ntp_lite", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_robot_stage_prints_json_and_writes_a_loadable_xml(tmp_path):
+    out = _run_cli("robot", "--out", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    metrics = json.loads(out.stdout.strip().splitlines()[-1])
+    assert {"nq", "nv", "nu", "mass_kg", "com_height_m", "xml"} <= metrics.keys()
+    assert (metrics["nq"], metrics["nv"], metrics["nu"]) == (29, 28, 20)
+    assert 46.0 <= metrics["mass_kg"] <= 48.5 and 0.90 <= metrics["com_height_m"] <= 0.97
+    xml = Path(metrics["xml"])
+    assert xml.is_file() and xml.is_relative_to(tmp_path)
+    model = mujoco.MjModel.from_xml_path(str(xml))
+    assert (model.nq, model.nv, model.nu, model.nkey) == (29, 28, 20, 1)
+    assert model.body_subtreemass[0] == pytest.approx(metrics["mass_kg"], abs=1e-9)
+    config = json.loads((xml.parent / "config.json").read_text())
+    assert config["robot"]["variant"] == "default" and len(config["config_hash"]) == 12
+
+
+def test_robot_stage_rejects_bad_options(tmp_path):
+    out = _run_cli("robot", "--out", str(tmp_path), "--leg-scale", "-1")
+    assert out.returncode != 0
+    assert "leg_scale" in out.stderr
+    assert not (tmp_path / "robot" / "digit.xml").exists()  # nothing half-written

@@ -1,0 +1,178 @@
+"""Properties of the causal transformer: causality, masking, the mask token, padding, configs, the model card."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from ntp_lite.config import ConfigError, config_hash
+from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse, parameter_count, size_table
+from ntp_lite.train import TrainConfig
+
+LAYOUTS = [("concat", "aligned"), ("separate", "aligned"), ("separate", "nonaligned")]
+CARD = Path(__file__).resolve().parents[1] / "data_cards" / "model_card.md"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny models run fastest on one thread (and the test machine is shared)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _inputs(cfg: ModelConfig, B: int = 3, T: int | None = None, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    T = T or cfg.context
+    obs = torch.randn(B, T, cfg.obs_dim, generator=g)
+    act = torch.randn(B, T, cfg.action_dim, generator=g)
+    has = torch.rand(B, T, generator=g) > 0.3
+    return obs, act, has
+
+
+@pytest.mark.parametrize("layout,alignment", LAYOUTS)
+def test_perturbing_step_t_plus_1_leaves_outputs_up_to_t_unchanged(layout, alignment):
+    torch.manual_seed(0)
+    cfg = ModelConfig.tiny().replace(token_layout=layout, alignment=alignment)
+    model = NTPTransformer(cfg).eval()
+    obs, act, has = _inputs(cfg)
+    pred, _ = model(obs, act, has)
+    tps = cfg.tokens_per_step
+    for t in range(cfg.context - 1):
+        o2, a2, h2 = obs.clone(), act.clone(), has.clone()
+        o2[:, t + 1:] += 10 * torch.randn_like(o2[:, t + 1:])
+        a2[:, t + 1:] += 10.0
+        h2[:, t + 1:] = ~h2[:, t + 1:]
+        pred2, _ = model(o2, a2, h2)
+        n = (t + 1) * tps
+        assert torch.equal(pred[:, :n], pred2[:, :n]), f"step {t} saw the future"
+        assert not torch.allclose(pred[:, n:], pred2[:, n:]), "perturbation had no effect at all"
+
+
+def test_masked_positions_contribute_zero_loss_and_gradient():
+    torch.manual_seed(0)
+    pred = torch.randn(2, 5, 7, requires_grad=True)
+    targets = torch.randn(2, 5, 7)
+    mask = torch.rand(2, 5, 7) > 0.5
+    loss = masked_mse(pred, targets, mask)
+    wild = targets.clone()
+    wild[~mask] = float("nan")  # whatever sits under the mask cannot leak in
+    loss_wild = masked_mse(pred, wild, mask)
+    assert torch.equal(loss, loss_wild)
+    loss_wild.backward()
+    assert torch.all(pred.grad[~mask] == 0) and torch.all(pred.grad[mask] != 0)
+    expected = ((pred - targets)[mask] ** 2).mean()
+    torch.testing.assert_close(loss, expected)
+
+
+@pytest.mark.parametrize("layout", ["concat", "separate"])
+def test_the_model_sees_the_mask_token_where_actions_are_missing(layout):
+    torch.manual_seed(0)
+    cfg = ModelConfig.tiny().replace(token_layout=layout)
+    model = NTPTransformer(cfg).eval()
+    obs, act, has = _inputs(cfg)
+    valid = torch.ones_like(has)
+    x, _ = model.embed(obs, act, has, valid)
+    junk = torch.where(has.unsqueeze(-1), act, act + 100.0)  # change only the missing actions
+    x2, _ = model.embed(obs, junk, has, valid)
+    assert torch.equal(x, x2)
+    # where has is false the token is built from [M]: replace by hand and compare
+    filled = torch.where(has.unsqueeze(-1), model.bn_act(act, has), model.mask_token)
+    o = model.bn_obs(obs, valid)
+    if layout == "concat":
+        ref = model.proj_in(torch.cat([o, filled], -1))
+    else:
+        ref = torch.stack([model.proj_obs(o), model.proj_act(filled)], 2).flatten(1, 2)
+    torch.testing.assert_close(x, ref)
+    # the mask token gets a gradient only through steps where actions are missing
+    model.train()
+    pred, _ = model(obs, act, torch.ones_like(has))
+    pred.sum().backward()
+    assert model.mask_token.grad is None or torch.all(model.mask_token.grad == 0)
+
+
+@pytest.mark.parametrize("layout,alignment", LAYOUTS)
+def test_left_padded_window_equals_the_shorter_window(layout, alignment):
+    torch.manual_seed(0)
+    cfg = ModelConfig.tiny().replace(token_layout=layout, alignment=alignment)
+    model = NTPTransformer(cfg).eval()
+    obs, act, has = _inputs(cfg, B=1)
+    pad = 3
+    valid = torch.ones_like(has)
+    valid[:, :pad] = False
+    noisy = obs.clone()
+    noisy[:, :pad] = 99.0  # padding content is never attended to
+    pred_pad, _ = model(noisy, act, has, valid)
+    pred_short, _ = model(obs[:, pad:], act[:, pad:], has[:, pad:])
+    tps = cfg.tokens_per_step
+    torch.testing.assert_close(pred_pad[:, pad * tps:], pred_short, atol=1e-5, rtol=1e-5)
+
+
+def test_batchnorm_statistics_ignore_padding_and_missing_actions():
+    torch.manual_seed(0)
+    cfg = ModelConfig.tiny()
+    model = NTPTransformer(cfg).train()
+    obs, act, has = _inputs(cfg, B=4)
+    valid = torch.ones_like(has)
+    valid[:, :2] = False
+    obs2, act2 = obs.clone(), act.clone()
+    obs2[~valid] = 1e3
+    act2[~(has & valid)] = -1e3
+    p1, _ = model(obs, act, has, valid)
+    p2, _ = model(obs2, act2, has, valid)
+    torch.testing.assert_close(p1[valid], p2[valid])
+
+
+def test_unknown_variant_names_and_bad_sizes_are_clear_errors():
+    with pytest.raises(ConfigError, match="token_layout.*'interleaved'"):
+        ModelConfig(token_layout="interleaved")
+    with pytest.raises(ConfigError, match="alignment"):
+        ModelConfig(alignment="sideways")
+    with pytest.raises(ConfigError, match="loss.*'l1'"):
+        ModelConfig(loss="l1")
+    with pytest.raises(ConfigError, match="nonaligned"):
+        ModelConfig(alignment="nonaligned")  # needs separate tokens
+    with pytest.raises(ConfigError, match="d_model"):
+        ModelConfig(d_model=100, n_head=3)
+    with pytest.raises(ConfigError, match="size"):
+        ModelConfig.sized("huge")
+    model = NTPTransformer(ModelConfig.tiny())
+    obs = torch.zeros(1, 4, 48)
+    with pytest.raises(ModelError, match="observation dim 49"):
+        model(obs, torch.zeros(1, 4, 20), torch.ones(1, 4, dtype=torch.bool))
+
+
+def test_paper_sizes_grow_and_default_is_medium():
+    rows = {r["size"]: r for r in size_table()}
+    assert rows["small"]["params"] < rows["medium"]["params"] < rows["large"]["params"]
+    assert 0.9e6 < rows["small"]["params"] < 1.2e6  # paper: 1M
+    assert 1.6e6 < rows["medium"]["params"] < 2.2e6  # paper: 2M
+    assert parameter_count(ModelConfig.default()) == rows["medium"]["params"]
+    d = ModelConfig.default()
+    assert (d.d_model, d.n_layer, d.n_head, d.context) == (192, 4, 4, 16)
+
+
+def _front_matter(path: Path) -> dict:
+    text = path.read_text()
+    assert text.startswith("---\n"), f"{path}: no YAML front matter"
+    return yaml.safe_load(text.split("---\n", 2)[1])
+
+
+def test_model_card_front_matter_matches_the_built_model():
+    card = _front_matter(CARD)
+    cfg = ModelConfig.default()
+    arch = card["architecture"]
+    for key in ("d_model", "n_layer", "n_head", "context", "mlp_ratio", "token_layout", "alignment", "loss"):
+        assert arch[key] == getattr(cfg, key), key
+    assert card["inputs"]["observation_dim"] == cfg.obs_dim and card["inputs"]["action_dim"] == cfg.action_dim
+    assert card["outputs"]["per_token"] == cfg.obs_dim + cfg.action_dim
+    assert card["parameters"]["default"] == parameter_count(cfg)
+    assert card["parameters"]["tiny"] == parameter_count(ModelConfig.tiny())
+    for row in size_table():
+        assert card["parameters"]["sizes"][row["size"]] == row["params"], row["size"]
+    assert card["licence"]
+    assert card["config_hash"] == config_hash(TrainConfig.default())

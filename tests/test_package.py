@@ -1,0 +1,112 @@
+"""Package-level contracts: public names, CLI help, committed notebooks, data-card front matter."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+import ntp_lite
+from ntp_lite import cli
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
+CARDS = sorted((REPO / "data_cards").glob("*.md"))
+
+
+def front_matter(path: Path) -> dict:
+    """The YAML block between the leading ``---`` lines of a card; raises ValueError naming the file."""
+    text = path.read_text()
+    m = re.match(r"---\n(.*?)\n---\n", text, re.S)
+    if not m:
+        raise ValueError(f"{path}: no YAML front matter (--- ... ---) at the top")
+    data = yaml.safe_load(m.group(1))
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: front matter is not a mapping")
+    return data
+
+
+@pytest.mark.parametrize("name", ntp_lite.__all__)
+def test_every_public_name_resolves(name):
+    assert getattr(ntp_lite, name) is not None
+
+
+def test_module_help():
+    out = subprocess.run([sys.executable, "-m", "ntp_lite", "--help"], cwd=REPO, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    for stage in cli.STAGES:
+        assert stage in out.stdout
+
+
+@pytest.mark.parametrize("stage", list(cli.STAGES))
+def test_every_subcommand_has_help(stage, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main([stage, "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert "--preset" in text and "--seed" in text and "--out" in text
+
+
+def test_notebook_01_exists():
+    assert (REPO / "notebooks" / "01_robot.ipynb") in NOTEBOOKS
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_is_committed_stripped(path):
+    nb = json.loads(path.read_text())
+    cells = nb["cells"]
+    for i, cell in enumerate(cells):
+        if cell["cell_type"] == "code":
+            assert cell.get("outputs") == [], f"{path.name}: cell {i} has outputs"
+            assert cell.get("execution_count") is None, f"{path.name}: cell {i} has an execution count"
+    title = "".join(cells[0]["source"]).lstrip()
+    assert cells[0]["cell_type"] == "markdown" and title.startswith("# "), f"{path.name}: no title in cell 1"
+    assert title.splitlines()[0].rstrip().endswith("?"), f"{path.name}: the title is not a question"
+    params = cells[1]
+    assert params["cell_type"] == "code" and "parameters" in params.get("metadata", {}).get("tags", []), \
+        f"{path.name}: cell 2 is not tagged 'parameters'"
+
+
+@pytest.mark.parametrize("path", CARDS, ids=lambda p: p.name)
+def test_data_card_front_matter_parses(path):
+    if path.name == "README.md" and not path.read_text().startswith("---"):
+        return  # the index may go without front matter
+    assert front_matter(path)
+
+
+def test_data_card_index_lists_every_card():
+    index = (REPO / "data_cards" / "README.md").read_text()
+    for card in ("robot", "teacher_rollouts", "model_based_rollouts", "retargeted_motion", "model_card",
+                 "dataset_format"):
+        assert f"{card}.md" in index, card
+
+
+def test_robot_card_matches_the_built_model():
+    from ntp_lite import robot
+
+    card = front_matter(REPO / "data_cards" / "robot.md")
+    model = robot.build_model()
+    s = robot.summary(model)
+    assert (card["nq"], card["nv"], card["nu"]) == (s["nq"], s["nv"], s["nu"])
+    assert card["mass_kg"] == pytest.approx(s["mass_kg"], abs=5e-4)
+    assert card["com_height_m"] == pytest.approx(s["com_height_m"], abs=5e-4)
+    assert card["actuators"] == list(robot.ACTUATED_JOINTS)
+    assert card["independent_dof"] == s["independent_dof"]
+    assert card["timestep_s"] == model.opt.timestep
+    assert card["generator"] == "ntp_lite.robot.build_model"
+    from ntp_lite.config import config_hash
+
+    assert card["config_hash"] == config_hash(robot.RobotConfig.default())
+
+
+def test_front_matter_errors_name_the_file(tmp_path):
+    bad = tmp_path / "bad.md"
+    bad.write_text("no front matter here\n")
+    with pytest.raises(ValueError, match="bad.md"):
+        front_matter(bad)

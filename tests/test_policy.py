@@ -1,0 +1,122 @@
+"""The KV-cached policy equals a full recompute of its window at every step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ntp_lite.config import config_hash
+from ntp_lite.model import ModelConfig, ModelError, NTPTransformer
+from ntp_lite.policy import CheckpointError, StudentPolicy
+from ntp_lite.tokens import Normalizer, toy_gait_episodes
+from ntp_lite.train import TrainConfig, save_checkpoint
+
+LAYOUTS = [("concat", "aligned"), ("separate", "aligned"), ("separate", "nonaligned")]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny models run fastest on one thread (and the test machine is shared)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def normalizer():
+    return Normalizer.from_episodes(toy_gait_episodes(2, 30))
+
+
+def _model(layout="concat", alignment="aligned", seed=0):
+    torch.manual_seed(seed)
+    model = NTPTransformer(ModelConfig.tiny().replace(token_layout=layout, alignment=alignment))
+    with torch.no_grad():  # non-trivial BatchNorm statistics
+        model.bn_obs.running_mean.normal_()
+        model.bn_act.running_var.uniform_(0.5, 2.0)
+    return model.eval()
+
+
+def _obs_stream(steps, n_envs, seed=0):
+    ep = toy_gait_episodes(1, steps, seed=seed)[0].obs
+    rng = np.random.default_rng(seed)
+    return [ep[t][None].repeat(n_envs, 0) + rng.normal(0, 0.05, (n_envs, 49)).astype(np.float32)
+            for t in range(steps)]
+
+
+@pytest.mark.parametrize("layout,alignment", LAYOUTS)
+@pytest.mark.parametrize("stride", [1, "half"])
+def test_cached_steps_equal_full_recompute_at_every_step(normalizer, layout, alignment, stride):
+    model = _model(layout, alignment)
+    cap = model.cfg.context - (alignment == "nonaligned")
+    stride = cap // 2 if stride == "half" else stride
+    cached = StudentPolicy(model, normalizer, stride=stride, cache=True)
+    full = StudentPolicy(model, normalizer, stride=stride, cache=False)
+    n_envs, steps = 3, 3 * model.cfg.context + 5
+    cached.reset(n_envs)
+    full.reset(n_envs)
+    since_reset = np.zeros(n_envs, int)
+    worst = 0.0
+    for t, obs in enumerate(_obs_stream(steps, n_envs)):
+        if t == 13:  # a new episode in env 1 while the others carry on
+            cached.reset_envs([False, True, False])
+            full.reset_envs([False, True, False])
+            since_reset[1] = 0
+        a, b = cached.act(obs), full.act(obs)
+        since_reset += 1
+        worst = max(worst, float(np.abs(a - b).max()))
+        assert np.abs(a - b).max() <= 1e-5, f"step {t}: cached and recomputed actions differ"
+        assert a.shape == (n_envs, 20) and a.dtype == np.float32
+        np.testing.assert_array_equal(cached.window_len, full.window_len)
+        assert (cached.window_len <= np.minimum(since_reset, cap)).all()
+        assert (cached.window_len >= np.minimum(since_reset, cap - stride + 1)).all()
+        if stride == 1:
+            np.testing.assert_array_equal(cached.window_len, np.minimum(since_reset, cap))
+    assert worst <= 1e-5
+
+
+def test_policy_action_is_the_model_output_on_its_own_history(normalizer):
+    """Independent of the policy's bookkeeping: rebuild each window from the history kept here."""
+    model = _model()
+    K, m = model.cfg.context, model.cfg.obs_dim
+    policy = StudentPolicy(model, normalizer)
+    policy.reset(2)
+    obs_hist, act_hist = [], []
+    for t, obs in enumerate(_obs_stream(2 * K + 3, 2, seed=5)):
+        a = policy.act(obs)
+        obs_hist.append(normalizer.norm_obs(obs))
+        w = min(t + 1, K)
+        o = torch.from_numpy(np.stack(obs_hist[-w:], 1))
+        prev = [normalizer.norm_action(x) for x in act_hist[-w:]] if t else []
+        prev = ([np.zeros((2, 20), np.float32)] * (w - len(prev)) + prev)[-w:]
+        has = torch.ones(2, w, dtype=torch.bool)
+        if t < K:
+            has[:, 0] = False  # the episode's first step has no previous action: [M]
+        with torch.no_grad():
+            pred, _ = model(o, torch.from_numpy(np.stack(prev, 1).astype(np.float32)), has)
+        expect = normalizer.denorm_action(pred[:, -1, m:].numpy())
+        np.testing.assert_allclose(a, expect, atol=1e-5, rtol=1e-5)
+        act_hist.append(a)
+
+
+def test_from_checkpoint_round_trip_and_bad_input(tmp_path, normalizer):
+    model = _model()
+    cfg = TrainConfig.tiny()
+    opt = torch.optim.AdamW(model.parameters())
+    path = save_checkpoint(tmp_path, model, opt, normalizer, cfg, 0, config_hash(cfg))
+    loaded = StudentPolicy.from_checkpoint(path)
+    direct = StudentPolicy(model, normalizer)
+    loaded.reset(2)
+    direct.reset(2)
+    for obs in _obs_stream(10, 2):
+        np.testing.assert_array_equal(loaded.act(obs), direct.act(obs))
+    with pytest.raises(ModelError, match=r"expected obs of shape \(2, 49\)"):
+        loaded.act(np.zeros((2, 48), np.float32))
+    with pytest.raises(ModelError, match="stride"):
+        StudentPolicy(model, normalizer, stride=0)
+    (tmp_path / "junk.safetensors").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.safetensors"):
+        StudentPolicy.from_checkpoint(tmp_path / "junk.safetensors")
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        StudentPolicy.from_checkpoint(tmp_path / "missing.safetensors")

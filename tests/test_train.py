@@ -1,0 +1,169 @@
+"""Training: overfitting, resume, determinism, staged training, validation split, errors, CLI, torchrun."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from ntp_lite import cli
+from ntp_lite.config import ConfigError
+from ntp_lite.dataset import open_dataset, write_dataset
+from ntp_lite.model import ModelConfig, NTPTransformer
+from ntp_lite.policy import load_checkpoint
+from ntp_lite.tokens import EpisodeWindows, Normalizer, toy_gait_episodes
+from ntp_lite.train import (
+    TrainConfig,
+    TrainError,
+    check_data_fits,
+    evaluate,
+    learning_rate,
+    save_checkpoint,
+    split_episodes,
+    stage_bounds,
+    train,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data") / "toy"
+    eps = toy_gait_episodes(6, 60, seed=1) + toy_gait_episodes(3, 60, seed=2, with_actions=False)
+    return write_dataset(root, eps, config={"generator": "toy_gait_episodes"})
+
+
+def _log(workdir) -> list[dict]:
+    with open(Path(workdir) / "log.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_model_overfits_two_episodes(tmp_path):
+    root = write_dataset(tmp_path / "two", toy_gait_episodes(2, 40, seed=9), config={"generator": "toy"})
+    cfg = TrainConfig.tiny().replace(steps=300, batch_size=32, lr=3e-3, warmup_steps=20, val_fraction=0.0,
+                                     weight_decay=0.0, log_interval=1, eval_interval=300, ckpt_interval=300)
+    r = train(cfg, [root], tmp_path / "run", progress=False)
+    first = float(_log(tmp_path / "run")[0]["train_loss"])
+    model, norm, _ = load_checkpoint(r.checkpoint)
+    windows = EpisodeWindows(open_dataset(root).episodes, model.cfg, norm)
+    err = evaluate(model, windows, np.arange(len(windows)), "cpu")  # every window, eval mode
+    mse = err["val_state_error"] + err["val_action_error"]
+    print(f"overfit two episodes: first-step loss {first:.4f}, final batch loss {r.train_loss:.5f}, "
+          f"state+action MSE over all windows {mse:.5f}")
+    assert mse < 0.01 and mse < first / 100, (first, err)
+
+
+def test_resumed_run_ends_with_the_same_weights(tmp_path, data):
+    cfg = TrainConfig.tiny().replace(steps=40, ckpt_interval=15, eval_interval=20)
+    full = train(cfg, [data], tmp_path / "full", progress=False)
+    part = train(cfg, [data], tmp_path / "split", stop_after=22, progress=False)
+    assert part.steps == 22 and not part.complete
+    assert load_checkpoint(part.checkpoint)[2]["step"] == 22
+    rest = train(cfg, [data], tmp_path / "split", resume=True, progress=False)
+    assert rest.steps == 40 and rest.complete
+    a, b = load_file(full.checkpoint), load_file(rest.checkpoint)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert rest.val_prediction_error == full.val_prediction_error
+    split_log = {r["step"]: r["train_loss"] for r in _log(tmp_path / "split")}  # + a row at the stop (22)
+    assert {r["step"]: r["train_loss"] for r in _log(tmp_path / "full")}.items() <= split_log.items()
+
+
+def test_same_seed_same_bytes_other_seed_other_weights(tmp_path, data):
+    cfg = TrainConfig.tiny().replace(steps=12)
+    a = train(cfg, [data], tmp_path / "a", progress=False)
+    b = train(cfg, [data], tmp_path / "b", progress=False)
+    c = train(cfg.replace(seed=1), [data], tmp_path / "c", progress=False)
+    assert Path(a.checkpoint).read_bytes() == Path(b.checkpoint).read_bytes()
+    assert Path(a.checkpoint).read_bytes() != Path(c.checkpoint).read_bytes()
+    again = train(cfg, [data], tmp_path / "a", progress=False)  # a finished run of the same config is reused
+    assert again.reused and again.checkpoint == a.checkpoint
+
+
+def test_staged_training_pretrains_on_observations_then_fine_tunes(tmp_path, data):
+    cfg = TrainConfig.tiny().replace(steps=20, staged=True, pretrain_fraction=0.5, log_interval=5)
+    assert stage_bounds(cfg) == [("pretrain", 0, 10), ("finetune", 10, 20)]
+    assert learning_rate(cfg, 10) == pytest.approx(cfg.lr / cfg.warmup_steps)  # warm-up restarts at fine-tuning
+    r = train(cfg, [data], tmp_path / "staged", progress=False)
+    stages = [row["stage"] for row in _log(tmp_path / "staged")]
+    assert stages == ["pretrain", "pretrain", "finetune", "finetune"]
+    assert r.val_prediction_error is not None
+
+
+def test_learning_rate_warms_up_then_decays():
+    cfg = TrainConfig.tiny().replace(steps=100, warmup_steps=10, lr=1e-3, min_lr_ratio=0.1)
+    lrs = [learning_rate(cfg, s) for s in range(100)]
+    assert lrs[9] == pytest.approx(1e-3) and lrs[0] == pytest.approx(1e-4)
+    assert all(a >= b for a, b in zip(lrs[9:-1], lrs[10:], strict=True)) and lrs[-1] >= 1e-4 * 0.999
+
+
+def test_validation_holds_out_whole_teacher_episodes(data):
+    ds = open_dataset(data)
+    train_eps, val_eps, source = split_episodes([ds], TrainConfig.tiny().replace(val_fraction=0.34))
+    assert source == "teacher" and len(val_eps) == 2 and len(train_eps) == 7
+    assert all(e.task == "teacher" for e in val_eps)
+    held = {id(e) for e in val_eps}
+    assert not any(id(e) in held for e in train_eps)
+
+
+def test_episodes_marked_val_are_the_validation_set(tmp_path):
+    eps = toy_gait_episodes(4, 30)
+    eps[2] = eps[2]._replace(meta={**eps[2].meta, "split": "val"})
+    ds = open_dataset(write_dataset(tmp_path / "marked", eps, config={"generator": "toy"}))
+    _, val_eps, source = split_episodes([ds], TrainConfig.tiny())
+    assert source == "teacher (split=val)" and len(val_eps) == 1
+    np.testing.assert_array_equal(val_eps[0].obs, eps[2].obs)
+
+
+def test_mismatched_dimensions_and_unknown_variants_are_clear_errors(tmp_path, data):
+    cfg = TrainConfig.tiny().replace(model=ModelConfig.tiny().replace(obs_dim=48))
+    with pytest.raises(TrainError, match=r"toy: episode 0: field 'observation.state' has 49 values.*expects 48"):
+        train(cfg, [data], tmp_path / "bad", progress=False)
+    model = NTPTransformer(cfg.model)
+    norm = Normalizer.from_stats({"observation.state": {"mean": [0.0] * 48, "std": [1.0] * 48},
+                                  "action": {"mean": [0.0] * 20, "std": [1.0] * 20}})
+    ckpt = save_checkpoint(tmp_path / "ckpt48", model, torch.optim.AdamW(model.parameters()), norm, cfg, 0, "x")
+    with pytest.raises(TrainError, match=r"observation.state.*expects 48.*ckpt48"):
+        check_data_fits(ckpt, [data])
+    with pytest.raises(ConfigError, match="token_layout: unknown variant 'interleaved'"):
+        cli.main(["train", "--data", str(data), "--layout", "interleaved", "--out", str(tmp_path)])
+    with pytest.raises(ConfigError, match="size"):
+        cli.main(["train", "--data", str(data), "--size", "huge", "--out", str(tmp_path)])
+    with pytest.raises(ConfigError, match="device"):
+        TrainConfig(device="tpu")
+
+
+def test_cli_prints_the_metrics_json_last(tmp_path, data, capsys):
+    assert cli.main(["train", "--data", str(data), "--preset", "tiny", "--steps", "8", "--seed", "3",
+                     "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("steps", "train_loss", "val_prediction_error", "samples_per_second", "checkpoint"):
+        assert key in out, key
+    assert out["steps"] == 8 and Path(out["checkpoint"]).is_file() and out["samples_per_second"] > 0
+
+
+def test_torchrun_two_cpu_processes_match_one(tmp_path, data, capsys):
+    args = ["-m", "ntp_lite", "train", "--data", str(data), "--preset", "tiny", "--steps", "10", "--seed", "0"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          *args, "--out", str(tmp_path / "two")], env=env, cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-2000:]
+    assert cli.main([*args[2:], "--out", str(tmp_path / "one")]) == 0  # the same command, in this process
+    r1 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    r2 = json.loads(two.stdout.strip().splitlines()[-1])
+    a, b = load_file(r1["checkpoint"]), load_file(r2["checkpoint"])
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4, msg=k)
+    assert r2["train_loss"] == pytest.approx(r1["train_loss"], rel=1e-4)
+    assert r2["val_prediction_error"] == pytest.approx(r1["val_prediction_error"], rel=1e-4)
