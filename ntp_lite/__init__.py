@@ -41,7 +41,8 @@ _EXPORTS.update({name: "ntp_lite.motion" for name in (
     "MotionClip", "MotionError", "GaitConfig", "VideoNoiseConfig", "synthesize_gait", "load_deepmimic", "load_bvh",
     "load_amass", "load_phalp", "emulate_video")})
 _EXPORTS.update({name: "ntp_lite.retarget" for name in (
-    "Retargeter", "RetargetConfig", "RetargetRunConfig", "RetargetError", "scale_targets")})
+    "Retargeter", "RetargetConfig", "RetargetRunConfig", "RetargetError", "scale_targets", "render_trajectory",
+    "time_scale_clip")})
 _EXPORTS.update({"ModelConfig": "ntp_lite.model", "NTPTransformer": "ntp_lite.model",
                  "EpisodeWindows": "ntp_lite.tokens", "Normalizer": "ntp_lite.tokens",
                  "StudentPolicy": "ntp_lite.policy", "load_checkpoint": "ntp_lite.policy",

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ntp_lite.config import ConfigError, atomic_write_text, config_hash, for_preset, to_dict
-from ntp_lite.motion import KP, MotionClip, MotionError, repair_lr_swaps, resample
+from ntp_lite.motion import DEEPMIMIC_CLIPS, KP, MotionClip, MotionError, repair_lr_swaps, resample
 from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
 
 #: Robot points tracked, with the human keypoint each follows (§6.2). Joint names = joint origins; others = sites.
@@ -131,7 +131,7 @@ class RetargetConfig:
     max_root_speed: float = 0.0
     mocap_max_error_m: float = 0.05
     video_max_error_m: float = 0.10
-    video_max_cost: float = 0.15
+    video_max_cost: float = 0.7
     single_thread_blas: bool = True
     robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
 
@@ -1268,8 +1268,11 @@ def make_episode_from(
 class _ClipJob:
     """Picklable ``make_episode(seed)`` for ``ntp_lite.dataset.generate``; logs every clip (kept or not)."""
 
-    def __init__(self, run_cfg: RetargetRunConfig, log_dir: Path, path: str | None, trusted: bool):
+    def __init__(
+        self, run_cfg: RetargetRunConfig, log_dir: Path, path: str | None, trusted: bool, base_seed: int | None = None
+    ):
         self.run_cfg, self.log_dir, self.path, self.trusted = run_cfg, Path(log_dir), path, trusted
+        self.base_seed = base_seed
         self._rt = None
 
     def __getstate__(self):
@@ -1279,6 +1282,11 @@ class _ClipJob:
         if self._rt is None:
             self._rt = Retargeter(self.run_cfg.retarget)
         index = int(seed) % 2
+        if self.run_cfg.source == "deepmimic" and self.base_seed is not None:  # walk, run in episode order
+            from ntp_lite.dataset import episode_seed
+
+            order = [episode_seed(self.base_seed, i) for i in range(self.run_cfg.clips)]
+            index = order.index(int(seed)) % 2 if int(seed) in order else index
         clip, clean = source_clip(
             self.run_cfg.source,
             int(seed) % (2**31),
@@ -1306,10 +1314,12 @@ def run(
 
     out = Path(out)
     n = 1 if run_cfg.source in ("bvh", "amass", "phalp") else run_cfg.clips
+    if run_cfg.source == "deepmimic":  # two distinct clips (walk, run), independent of the seed
+        n = min(n, len(DEEPMIMIC_CLIPS))
     h = config_hash(run_cfg, {"seed": seed, "path": str(path)})
     root = out / "retarget" / f"{run_cfg.source}-{h}"
     log_dir = root / "meta" / "ntp_retarget"
-    job = _ClipJob(dataclasses.replace(run_cfg, clips=n), log_dir, path, trusted)
+    job = _ClipJob(dataclasses.replace(run_cfg, clips=n), log_dir, path, trusted, seed)
     t0 = time.perf_counter()
     res = generate(
         root,
