@@ -230,6 +230,7 @@ def run_cli(args) -> dict:
     res = evaluate(factory, cfg, seed=args.seed, jobs=args.jobs)
     out = Path(args.out) / "eval"
     out.mkdir(parents=True, exist_ok=True)
-    tag = "teacher" if args.policy == "teacher" else Path(args.policy).stem
+    ckpt = Path(args.policy)
+    tag = "teacher" if args.policy == "teacher" else f"student-{ckpt.parent.name if ckpt.is_file() else ckpt.name}"
     np.savez(out / f"{tag}-seed{args.seed}.npz", commands=res.commands, errors=res.errors, fell=res.fell)
     return {**res.summary(cfg.bootstrap, args.seed), "policy": args.policy}

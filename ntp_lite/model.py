@@ -167,34 +167,22 @@ class MaskedBatchNorm(nn.Module):
                     self.running_mean.lerp_(mean.detach(), self.momentum)
                     self.running_var.lerp_(unbiased.detach(), self.momentum)
                 return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
-        return (x - self.running_mean) * torch.rsqrt(self.running_var + self.eps) * self.weight + self.bias
+        # running statistics: one fused op (x - mean) / sqrt(var + eps) * weight + bias
+        return F.batch_norm(x.reshape(-1, x.shape[-1]), self.running_mean, self.running_var, self.weight,
+                            self.bias, False, 0.0, self.eps).view(x.shape)
 
 
 class CausalSelfAttention(nn.Module):
+    """Multi-head self-attention with one fused QKV projection (its parameters; the maths is in :func:`block`)."""
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.n_head, self.dropout = cfg.n_head, cfg.dropout
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
-        self.resid_drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor, attend: torch.Tensor, kv: tuple | None = None) -> torch.Tensor:
-        """x (B, T, d); attend (B, 1, T, S) bool, True = may attend. With ``kv = (k_cache, v_cache, start)`` the
-        new keys/values are written into the cache at ``start`` and the queries attend over ``cache[:start+T]``."""
-        B, T, C = x.shape
-        q, k, v = self.qkv(x).view(B, T, 3, self.n_head, C // self.n_head).permute(2, 0, 3, 1, 4)  # (B, H, T, hd)
-        if kv is not None:
-            k_cache, v_cache, start = kv
-            k_cache[:, :, start:start + T] = k
-            v_cache[:, :, start:start + T] = v
-            k, v = k_cache[:, :, :start + T], v_cache[:, :, :start + T]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attend,
-                                           dropout_p=self.dropout if self.training else 0.0)
-        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, T, C)))
 
 
 class Block(nn.Module):
-    """Pre-LayerNorm transformer block (paper eqs. 6-8)."""
+    """Pre-LayerNorm transformer block (paper eqs. 6-8): parameters only; :func:`block` computes it."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -202,11 +190,54 @@ class Block(nn.Module):
         self.attn = CausalSelfAttention(cfg)
         self.ln_2 = nn.LayerNorm(cfg.d_model)
         self.mlp = nn.Sequential(nn.Linear(cfg.d_model, cfg.mlp_ratio * cfg.d_model), nn.ReLU(),
-                                 nn.Linear(cfg.mlp_ratio * cfg.d_model, cfg.d_model), nn.Dropout(cfg.dropout))
+                                 nn.Linear(cfg.mlp_ratio * cfg.d_model, cfg.d_model))
 
-    def forward(self, x: torch.Tensor, attend: torch.Tensor, kv: tuple | None = None) -> torch.Tensor:
-        x = x + self.attn(self.ln_1(x), attend, kv)
-        return x + self.mlp(self.ln_2(x))
+    def weights(self, frozen: bool = False) -> tuple:
+        """(ln_1 w, b, W_qkv, b, W_proj, b, ln_2 w, b, W_fc, b, W_out, b) with matrices laid out (in, out).
+
+        ``frozen=False``: transposed views of the parameters (gradients flow). ``frozen=True``: detached contiguous
+        copies, which small matrix products run up to twice as fast on (what the policy uses)."""
+        out = []
+        for mod in (self.ln_1, self.attn.qkv, self.attn.proj, self.ln_2, self.mlp[0], self.mlp[2]):
+            w, b = mod.weight, mod.bias
+            if isinstance(mod, nn.Linear):
+                w = w.detach().t().contiguous() if frozen else w.t()
+            elif frozen:
+                w = w.detach()
+            out += [w, b.detach() if frozen else b]
+        return tuple(out)
+
+
+def block(h: torch.Tensor, w: tuple, B: int, T: int, n_head: int, attend: torch.Tensor | None = None,
+          causal: bool = False, kv: tuple | None = None, last_only: bool = False, dropout: float = 0.0
+          ) -> torch.Tensor:
+    """One pre-LayerNorm block on the residual stream ``h`` (B*T, d), rows ordered (batch, token).
+
+    Attention: ``attend`` (B, 1, T, S) bool (True = may attend), or ``causal`` (T == S, no padding), or neither
+    (every query sees every key: one new token over a cache). With ``kv = (k_cache, v_cache, start)`` the T new
+    keys/values are written into the caches (B, H, capacity, hd) at ``start`` and the queries attend over
+    ``cache[:start+T]``. ``last_only``: only each stream's last token goes on past the attention's keys and
+    values (B rows out): what a policy reads, at a fraction of the cost.
+    """
+    ln1w, ln1b, wqkv, bqkv, wproj, bproj, ln2w, ln2b, w1, b1, w2, b2 = w
+    d = h.shape[1]
+    a = F.layer_norm(h, (d,), ln1w, ln1b)
+    q, k, v = torch.addmm(bqkv, a, wqkv).view(B, T, 3, n_head, d // n_head).permute(2, 0, 3, 1, 4).unbind(0)
+    if kv is not None:
+        k_cache, v_cache, start = kv
+        k_cache[:, :, start:start + T] = k
+        v_cache[:, :, start:start + T] = v
+        k, v = k_cache[:, :, :start + T], v_cache[:, :, :start + T]
+    if last_only and T > 1:
+        q, h = q[:, :, -1:], h.view(B, T, d)[:, -1]
+        attend = None if attend is None else attend[:, :, -1:]
+        causal, T = False, 1  # the last query sees every key that is not masked
+    y = F.scaled_dot_product_attention(q, k, v, attn_mask=attend, dropout_p=dropout, is_causal=causal)
+    y = torch.addmm(bproj, y.transpose(1, 2).reshape(B * T, d), wproj)
+    h = h + (F.dropout(y, dropout) if dropout else y)
+    a = F.layer_norm(h, (d,), ln2w, ln2b)
+    y = torch.addmm(b2, torch.relu_(torch.addmm(b1, a, w1)), w2)
+    return h + (F.dropout(y, dropout) if dropout else y)
 
 
 class NTPTransformer(nn.Module):
@@ -225,7 +256,6 @@ class NTPTransformer(nn.Module):
             self.proj_obs = nn.Linear(m, d)
             self.proj_act = nn.Linear(n, d)
         self.pos_emb = nn.Embedding(cfg.n_positions, d)
-        self.drop = nn.Dropout(cfg.dropout)
         self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, m + n)  # W_hat in R^{(m+n) x d} (paper eq. 9)
@@ -280,21 +310,48 @@ class NTPTransformer(nn.Module):
         causal = k_idx <= q_idx  # (T, S)
         return ((causal & token_valid[:, None, :]) | (k_idx == q_idx)).unsqueeze(1)
 
-    def run_blocks(self, x: torch.Tensor, attend: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
-        x = self.drop(x)
-        for i, block in enumerate(self.blocks):
-            x = block(x, attend, None if cache is None else (cache.k[i], cache.v[i], cache.length))
-        return self.head(self.ln_f(x))
+    def inference_weights(self) -> tuple:
+        """Detached, contiguous copies of the weights :meth:`run_blocks` needs (per block, then ln_f and head).
+
+        A snapshot: taken again after the weights change (the policy takes one at every ``reset``)."""
+        return (tuple(b.weights(frozen=True) for b in self.blocks), self.ln_f.weight.detach(),
+                self.ln_f.bias.detach(), self.head.weight.detach().t().contiguous(), self.head.bias.detach())
+
+    def run_blocks(self, x: torch.Tensor, attend: torch.Tensor | None = None, cache: KVCache | None = None, *,
+                   causal: bool = False, last_only: bool = False, weights: tuple | None = None) -> torch.Tensor:
+        """Tokens with positions x (B, T, d) -> outputs (B, T, m+n), or (B, 1, m+n) with ``last_only``.
+
+        ``attend``/``causal``: see :func:`block`. ``cache``: append the T tokens' keys/values at
+        ``cache.length`` (the caller advances the length). ``weights``: :meth:`inference_weights` (else the
+        parameters themselves, for training)."""
+        B, T, d = x.shape
+        if weights is None:
+            weights = (tuple(b.weights() for b in self.blocks), self.ln_f.weight, self.ln_f.bias,
+                       self.head.weight.t(), self.head.bias)
+        blocks, lnw, lnb, head_w, head_b = weights
+        p = self.cfg.dropout if self.training else 0.0
+        h = x.reshape(B * T, d)
+        if p:
+            h = F.dropout(h, p)
+        last = len(blocks) - 1
+        for i, w in enumerate(blocks):
+            kv = None if cache is None else (cache.k[i], cache.v[i], cache.length)
+            h = block(h, w, B, T, self.cfg.n_head, attend, causal, kv, last_only and i == last, p)
+        T = 1 if last_only else T
+        return torch.addmm(head_b, F.layer_norm(h, (d,), lnw, lnb), head_w).view(B, T, -1)
 
     def forward(self, obs, prev_action, prev_has, valid=None, targets=None, loss_mask=None):
         """obs (B, T, m), prev_action (B, T, n), prev_has (B, T) bool, valid (B, T) bool (None = all valid)
         -> pred (B, L, m+n), and the masked MSE against ``targets`` (B, L, m+n) when given (else None)."""
         self.check_inputs(obs, prev_action)
-        if valid is None:
+        if valid is None:  # no padding: plain causal attention, positions 0..L-1
             valid = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
-        x, token_valid = self.embed(obs, prev_action, prev_has, valid)
-        x = x + self.pos_emb(self.positions(token_valid))
-        pred = self.run_blocks(x, self.attend_mask(token_valid))
+            x, token_valid = self.embed(obs, prev_action, prev_has, valid)
+            pred = self.run_blocks(x + self.pos_emb.weight[:x.shape[1]], causal=True)
+        else:
+            x, token_valid = self.embed(obs, prev_action, prev_has, valid)
+            x = x + self.pos_emb(self.positions(token_valid))
+            pred = self.run_blocks(x, self.attend_mask(token_valid))
         loss = None if targets is None else masked_mse(pred, targets, loss_mask)
         return pred, loss
 

@@ -87,7 +87,11 @@ def load_checkpoint(path: str | Path, device="cpu") -> tuple[NTPTransformer, Nor
 
 
 class StudentPolicy:
-    """``reset(n_envs)``, then ``act(obs (B, 49) float32) -> (B, 20) float32`` joint position targets [rad]."""
+    """``reset(n_envs)``, then ``act(obs (B, 49) float32) -> (B, 20) float32`` joint position targets [rad].
+
+    The weights are snapshotted (contiguous inference copies) at every :meth:`reset`. At batch 1 a step is bound
+    by per-operation overhead, and runs fastest with ``torch.set_num_threads(1)`` (the caller's choice).
+    """
 
     def __init__(self, model: NTPTransformer, normalizer: Normalizer, device="cpu", stride: int = 1,
                  cache: bool = True):
@@ -111,31 +115,41 @@ class StudentPolicy:
         return cls(model, normalizer, device=device, stride=stride, cache=cache)
 
     # --- episode bookkeeping ----------------------------------------------------------------------------------
+    @torch.inference_mode()
     def reset(self, n_envs: int) -> None:
         """Start ``n_envs`` fresh episodes."""
-        cfg, B, dev = self.cfg, int(n_envs), self.device
+        cfg, B, dev, tps = self.cfg, int(n_envs), self.device, self.cfg.tokens_per_step
         self.n_envs = B
-        self.obs = torch.zeros(B, self.capacity, cfg.obs_dim, device=dev)  # normalised inputs of the window slots
-        self.prev_action = torch.zeros(B, self.capacity, cfg.action_dim, device=dev)
-        self.prev_has = torch.zeros(B, self.capacity, dtype=torch.bool, device=dev)
-        self.start = torch.zeros(B, dtype=torch.long, device=dev)  # first slot of each env's window
+        self.start = np.zeros(B, np.int64)  # first slot of each env's window (host-side bookkeeping)
         self.n_slots = 0  # slots filled (shared by all envs)
         self.last_action = torch.zeros(B, cfg.action_dim, device=dev)  # normalised a_{t-1}
         self.last_has = torch.zeros(B, dtype=torch.bool, device=dev)
-        tokens = self.capacity * self.cfg.tokens_per_step + (1 if self.speculative else 0)
-        self.cache = KVCache.empty(self.model, B, tokens, device=dev) if self.use_cache else None
+        self._all_have = False
+        self._ones = torch.ones(B, 1, dtype=torch.bool, device=dev)
+        if self.use_cache:  # token embeddings (no positions) of the window's slots; they do not depend on it
+            self.emb = torch.zeros(B, self.capacity * tps, cfg.d_model, device=dev)
+            self.cache = KVCache.empty(self.model, B, self.capacity * tps + (1 if self.speculative else 0),
+                                       device=dev)
+            self._weights = self.model.inference_weights()
+        else:  # the reference keeps the normalised inputs and recomputes the whole window with model.forward
+            self.obs = torch.zeros(B, self.capacity, cfg.obs_dim, device=dev)
+            self.prev_action = torch.zeros(B, self.capacity, cfg.action_dim, device=dev)
+            self.prev_has = torch.zeros(B, self.capacity, dtype=torch.bool, device=dev)
+            self.cache = None
 
     def reset_envs(self, mask) -> None:
         """Start new episodes in the envs where ``mask`` (B,) is true; the others carry on."""
-        m = torch.as_tensor(np.asarray(mask, dtype=bool), device=self.device)
-        self.start = torch.where(m, torch.full_like(self.start, self.n_slots), self.start)
+        mask = np.asarray(mask, dtype=bool)
+        self.start = np.where(mask, self.n_slots, self.start)
+        m = torch.as_tensor(mask, device=self.device)
         self.last_has = self.last_has & ~m
+        self._all_have = self._all_have and not mask.any()
         self.last_action = torch.where(m[:, None], torch.zeros_like(self.last_action), self.last_action)
 
     @property
     def window_len(self) -> np.ndarray:
         """Steps each env's current window holds (after the last ``act``)."""
-        return (self.n_slots - self.start).clamp_min(0).cpu().numpy()
+        return np.maximum(self.n_slots - self.start, 0)
 
     # --- stepping ---------------------------------------------------------------------------------------------
     @torch.inference_mode()
@@ -148,48 +162,68 @@ class StudentPolicy:
                              f"got {obs.shape}")
         o = (torch.from_numpy(obs).to(self.device) - self._o_mean) / self._o_std
         if self.n_slots == self.capacity:  # window full: advance by `stride` steps
-            keep = self.capacity - self.stride
-            for buf in (self.obs, self.prev_action, self.prev_has):
-                buf[:, :keep] = buf[:, self.stride:].clone()
-            self.start = (self.start - self.stride).clamp_min(0)
+            keep, s = self.capacity - self.stride, self.stride
+            bufs = (self.emb,) if self.cache is not None else (self.obs, self.prev_action, self.prev_has)
+            for buf in bufs:
+                n = buf.shape[1] // self.capacity  # tokens (or 1 input) per slot
+                buf[:, :keep * n] = buf[:, s * n:].clone()
+            self.start = np.maximum(self.start - s, 0)
             self.n_slots = keep
             if self.cache is not None:
                 self.cache.length = 0
-        j = self.n_slots
-        self.obs[:, j], self.prev_action[:, j], self.prev_has[:, j] = o, self.last_action, self.last_has
-        self.n_slots = j + 1
-        a = self._cached_action(j) if self.cache is not None else self._recompute_action()
-        self.last_action, self.last_has = a, torch.ones_like(self.last_has)
-        return (a * self._a_std + self._a_mean).cpu().numpy().astype(np.float32)
+        a = self._cached_action(o) if self.cache is not None else self._recompute_action(o)
+        self.last_action = a
+        if not self._all_have:  # every env now has a previous action
+            self.last_has, self._all_have = torch.ones_like(self.last_has), True
+        return (a * self._a_std + self._a_mean).cpu().numpy()
 
-    def _slot_valid(self, n: int) -> torch.Tensor:
-        return torch.arange(n, device=self.device)[None, :] >= self.start[:, None]  # (B, n)
+    def _token_valid(self, n: int) -> torch.Tensor:
+        """(B, n * tokens_per_step) bool: which tokens of the first ``n`` slots are real (not padding)."""
+        slots = torch.arange(n, device=self.device)[None, :] >= torch.as_tensor(self.start, device=self.device)[:, None]
+        return slots.repeat_interleave(self.cfg.tokens_per_step, dim=1)
 
-    def _cached_action(self, j: int) -> torch.Tensor:
-        """Append the steps not yet in the cache (one, or the kept ones after a slide) and read a_t."""
+    def _cached_action(self, o: torch.Tensor) -> torch.Tensor:
+        """Embed step t into its slot, run the tokens not yet in the cache (one step, or the kept ones and the new
+        one after a slide) and read a_t."""
         model, tps, m = self.model, self.cfg.tokens_per_step, self.cfg.obs_dim
-        first = self.cache.length // tps  # first slot not in the cache
-        new = slice(first, j + 1)
-        valid = self._slot_valid(j + 1)
-        x, _ = model.embed(self.obs[:, new], self.prev_action[:, new], self.prev_has[:, new], valid[:, new])
-        token_valid = valid.repeat_interleave(tps, dim=1)
-        pos = model.positions(token_valid)[:, first * tps:]
-        pred = model.run_blocks(x + model.pos_emb(pos), model.attend_mask(token_valid, x.shape[1]), self.cache)
-        self.cache.length += x.shape[1]
+        j = self.n_slots
+        x, _ = model.embed(o[:, None], self.last_action[:, None], self.last_has[:, None], self._ones)
+        self.emb[:, j * tps:(j + 1) * tps] = x
+        self.n_slots = j + 1
+        lo, hi = self.cache.length, (j + 1) * tps  # tokens [lo, hi) are new to the cache
+        T, padded = hi - lo, bool((self.start > 0).any())
+        if padded:  # some env started its episode inside this window: per-env positions and masks
+            token_valid = self._token_valid(j + 1)
+            x = self.emb[:, lo:hi] + model.pos_emb(model.positions(token_valid)[:, lo:])
+            attend, causal = model.attend_mask(token_valid, T), False
+        else:  # every window starts at slot 0: positions lo..hi-1, causal (or, one new token, no) mask
+            x = self.emb[:, lo:hi] + model.pos_emb.weight[lo:hi]
+            attend = None if T == 1 or lo == 0 else model.attend_mask(self._ones.expand(-1, hi), T)
+            causal = lo == 0 and T > 1
+        pred = model.run_blocks(x, attend, self.cache, causal=causal, last_only=True, weights=self._weights)
+        self.cache.length = hi
         if not self.speculative:
             return pred[:, -1, m:]
         # nonaligned: ô_{t+1} from the ā_t token, appended for one pass (not committed), predicts a_t
-        x_hat = model.proj_obs(model.bn_obs(pred[:, -1:, :m], valid[:, -1:]))
-        token_valid = torch.cat([token_valid, valid[:, -1:]], dim=1)
-        pos = model.positions(token_valid)[:, -1:]
-        pred = model.run_blocks(x_hat + model.pos_emb(pos), model.attend_mask(token_valid, 1), self.cache)
+        x_hat = model.proj_obs(model.bn_obs(pred[:, -1:, :m], self._ones))
+        attend = None  # one query over the cache: it sees everything but padding
+        if padded:
+            token_valid = torch.cat([token_valid, self._ones], dim=1)
+            pos = model.pos_emb(model.positions(token_valid)[:, -1:])
+            attend = model.attend_mask(token_valid, 1)
+        else:
+            pos = model.pos_emb.weight[hi:hi + 1]
+        pred = model.run_blocks(x_hat + pos, attend, self.cache, last_only=True, weights=self._weights)
         return pred[:, -1, m:]
 
-    def _recompute_action(self) -> torch.Tensor:
+    def _recompute_action(self, o: torch.Tensor) -> torch.Tensor:
         """The reference: a full forward pass over the window (no cache)."""
-        n, m = self.n_slots, self.cfg.obs_dim
+        j = self.n_slots
+        self.obs[:, j], self.prev_action[:, j], self.prev_has[:, j] = o, self.last_action, self.last_has
+        n, m = j + 1, self.cfg.obs_dim
+        self.n_slots = n
         obs, prev_action, prev_has = self.obs[:, :n], self.prev_action[:, :n], self.prev_has[:, :n]
-        valid = self._slot_valid(n)
+        valid = torch.arange(n, device=self.device)[None, :] >= torch.as_tensor(self.start, device=self.device)[:, None]
         if not self.speculative:
             pred, _ = self.model(obs, prev_action, prev_has, valid)
             return pred[:, -1, m:]

@@ -72,12 +72,96 @@ def reproduce(preset: str | None, seed: int, out: str | Path) -> dict:
         results[key] = {**load_stage(stage).run_cli(args), "wall_s": round(time.perf_counter() - t0, 1)}
         atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True, default=str) + "\n")
         print(f"[reproduce] {key}: {json.dumps(results[key], default=str)}", flush=True)
-    report = {"preset": preset, "results": str(out / "results.json")}
+    report = {"preset": preset, "results": str(out / "results.json"), **write_report(out, results, preset)}
     if missing:
         msg = f"stopped: stages not built yet: {', '.join(missing)}"
         print(f"[reproduce] {msg}", flush=True)
         report["not_built"] = missing
     return report
+
+
+# (results key, metric, label, paper's number or target) — the rows of the results table
+_ROWS = [
+    ("robot", "mass_kg", "robot mass [kg]", "45 (real Digit)"),
+    ("robot", "com_height_m", "nominal CoM height [m]", "—"),
+    ("teacher_rollouts", "fall_rate", "teacher rollouts: fall rate", "— (RL policy)"),
+    ("teacher_rollouts", "mean_velocity_error", "teacher rollouts: velocity error [m/s]", "—"),
+    ("teacher_rollouts", "episodes_per_hour", "teacher rollouts: episodes / hour", "—"),
+    ("model_based_rollouts", "fall_rate", "model-based rollouts: fall rate", "—"),
+    ("retarget_synthetic", "mean_keypoint_error_cm_kept", "synthetic retarget: keypoint error [cm]", "—"),
+    ("retarget_deepmimic", "mean_keypoint_error_cm_kept", "DeepMimic retarget: keypoint error [cm]", "—"),
+    ("retarget_video", "kept_fraction", "video stream: fraction kept by the cost filter", "low-cost subset"),
+    ("train", "val_prediction_error", "prediction error on held-out teacher episodes", "—"),
+    ("evaluate_teacher", "tracking_error_mean", "teacher tracking error [m]", "RL teacher: worse than student"),
+    ("evaluate_teacher", "fall_rate", "teacher fall rate (protocol)", "—"),
+    ("evaluate_student", "tracking_error_mean", "student tracking error [m]", "0.299 (align, concat)"),
+    ("evaluate_student", "fall_rate", "student fall rate (protocol)", "—"),
+]
+
+
+def write_report(out: Path, results: dict, preset: str) -> dict:
+    """``results.md`` (paper vs kit, every number from this run) and figures under ``figures/``."""
+    lines = [f"# ntp_lite results — preset `{preset}`", "",
+             "Every kit number below was printed by this run (`results.json` has all metrics).", "",
+             "| Quantity | Paper / target | Kit |", "|---|---|---|"]
+    for key, metric, label, paper in _ROWS:
+        if key in results and results[key].get(metric) is not None:
+            v = results[key][metric]
+            lines.append(f"| {label} | {paper} | {v:.4g} |" if isinstance(v, float) else f"| {label} | {paper} | {v} |")
+    figures = []
+    fig_dir = out / "figures"
+    if "train" in results and Path(results["train"].get("log", "")).is_file():
+        figures.append(_plot_training(Path(results["train"]["log"]), fig_dir / "training.png"))
+    if any(k.startswith("evaluate_") for k in results):
+        figures.append(_plot_tracking(out / "eval", fig_dir / "tracking_error.png"))
+    figures = [str(f) for f in figures if f is not None]
+    lines += ["", *(f"![{Path(f).stem}]({Path(f).relative_to(out)})" for f in figures)]
+    md = atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
+    return {"report": str(md), "figures": figures}
+
+
+def _plot_training(log_csv: Path, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    log = pd.read_csv(log_csv)
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot(log["step"], log["train_loss"], label="train loss")
+    val = log.dropna(subset=["val_prediction_error"])
+    ax.plot(val["step"], val["val_prediction_error"], "o-", label="val prediction error")
+    ax.set(xlabel="step", ylabel="MSE (normalised)", yscale="log")
+    ax.legend()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _plot_tracking(eval_dir: Path, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    files = sorted(eval_dir.glob("*.npz"))
+    if not files:
+        return None
+    fig, ax = plt.subplots(figsize=(5, 3))
+    for f in files:
+        d = np.load(f)
+        ax.hist(d["errors"], bins=20, alpha=0.6, label=f"{f.stem} (falls {int(d['fell'].sum())})")
+    ax.set(xlabel="tracking error [m]", ylabel="episodes")
+    ax.legend(fontsize=7)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def add_cli_arguments(parser) -> None:
