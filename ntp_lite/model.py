@@ -171,6 +171,11 @@ class MaskedBatchNorm(nn.Module):
         return F.batch_norm(x.reshape(-1, x.shape[-1]), self.running_mean, self.running_var, self.weight,
                             self.bias, False, 0.0, self.eps).view(x.shape)
 
+    def affine(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The running-statistics transform as ``x * scale + shift`` (detached): what eval mode computes."""
+        scale = (self.weight * torch.rsqrt(self.running_var + self.eps)).detach()
+        return scale, (self.bias - self.running_mean * scale).detach()
+
 
 class CausalSelfAttention(nn.Module):
     """Multi-head self-attention with one fused QKV projection (its parameters; the maths is in :func:`block`)."""
@@ -225,9 +230,9 @@ def block(h: torch.Tensor, w: tuple, B: int, T: int, n_head: int, attend: torch.
     q, k, v = torch.addmm(bqkv, a, wqkv).view(B, T, 3, n_head, d // n_head).permute(2, 0, 3, 1, 4).unbind(0)
     if kv is not None:
         k_cache, v_cache, start = kv
-        k_cache[:, :, start:start + T] = k
-        v_cache[:, :, start:start + T] = v
-        k, v = k_cache[:, :, :start + T], v_cache[:, :, :start + T]
+        k_cache.narrow(2, start, T).copy_(k)
+        v_cache.narrow(2, start, T).copy_(v)
+        k, v = k_cache.narrow(2, 0, start + T), v_cache.narrow(2, 0, start + T)
     if last_only and T > 1:
         q, h = q[:, :, -1:], h.view(B, T, d)[:, -1]
         attend = None if attend is None else attend[:, :, -1:]
@@ -281,14 +286,20 @@ class NTPTransformer(nn.Module):
         if obs.shape[-2] > self.cfg.context:
             raise ModelError(f"model inputs: window of {obs.shape[-2]} steps exceeds context {self.cfg.context}")
 
-    def embed(self, obs, prev_action, prev_has, valid):
+    def embed(self, obs, prev_action, prev_has, valid, batchnormed: bool = False):
         """Step inputs -> token embeddings without positions, and per-token validity.
 
-        obs (B, T, m), prev_action (B, T, n) normalised, prev_has (B, T) bool, valid (B, T) bool
-        -> x (B, L, d), token_valid (B, L) with L = T (concat) or 2T (separate, order o_0, ā_0, o_1, ā_1, ...)."""
-        o = self.bn_obs(obs, valid)
-        a = self.bn_act(prev_action, prev_has & valid)
-        a = torch.where(prev_has.unsqueeze(-1), a, self.mask_token.to(a.dtype))  # [M] where ā is missing
+        obs (B, T, m), prev_action (B, T, n) normalised, prev_has (B, T) bool (None: every ā is real), valid
+        (B, T) bool -> x (B, L, d), token_valid (B, L) with L = T (concat) or 2T (separate, order o_0, ā_0, o_1,
+        ā_1, ...). ``batchnormed``: the inputs already went through the input BatchNorm (eval mode: its
+        :meth:`MaskedBatchNorm.affine`), as the policy does in one step with its z-scoring."""
+        if not batchnormed:
+            o = self.bn_obs(obs, valid)
+            a = self.bn_act(prev_action, valid if prev_has is None else prev_has & valid)
+        else:
+            o, a = obs, prev_action
+        if prev_has is not None:
+            a = torch.where(prev_has.unsqueeze(-1), a, self.mask_token.to(a.dtype))  # [M] where ā is missing
         if self.cfg.token_layout == "concat":
             return self.proj_in(torch.cat([o, a], dim=-1)), valid
         B, T, _ = obs.shape

@@ -131,6 +131,11 @@ class StudentPolicy:
             self.cache = KVCache.empty(self.model, B, self.capacity * tps + (1 if self.speculative else 0),
                                        device=dev)
             self._weights = self.model.inference_weights()
+            # z-scoring and the input BatchNorm's running statistics folded into one x * scale + shift
+            so, to = self.model.bn_obs.affine()
+            self._o_scale = so / self._o_std
+            self._o_shift = to - self._o_mean * self._o_scale
+            self._a_scale, self._a_shift = self.model.bn_act.affine()
         else:  # the reference keeps the normalised inputs and recomputes the whole window with model.forward
             self.obs = torch.zeros(B, self.capacity, cfg.obs_dim, device=dev)
             self.prev_action = torch.zeros(B, self.capacity, cfg.action_dim, device=dev)
@@ -160,7 +165,7 @@ class StudentPolicy:
         if obs.shape != (self.n_envs, self.cfg.obs_dim):
             raise ModelError(f"policy.act: expected obs of shape ({self.n_envs}, {self.cfg.obs_dim}), "
                              f"got {obs.shape}")
-        o = (torch.from_numpy(obs).to(self.device) - self._o_mean) / self._o_std
+        o = torch.from_numpy(obs).to(self.device)
         if self.n_slots == self.capacity:  # window full: advance by `stride` steps
             keep, s = self.capacity - self.stride, self.stride
             bufs = (self.emb,) if self.cache is not None else (self.obs, self.prev_action, self.prev_has)
@@ -175,19 +180,21 @@ class StudentPolicy:
         self.last_action = a
         if not self._all_have:  # every env now has a previous action
             self.last_has, self._all_have = torch.ones_like(self.last_has), True
-        return (a * self._a_std + self._a_mean).cpu().numpy()
+        return torch.addcmul(self._a_mean, a, self._a_std).cpu().numpy()
 
     def _token_valid(self, n: int) -> torch.Tensor:
         """(B, n * tokens_per_step) bool: which tokens of the first ``n`` slots are real (not padding)."""
         slots = torch.arange(n, device=self.device)[None, :] >= torch.as_tensor(self.start, device=self.device)[:, None]
         return slots.repeat_interleave(self.cfg.tokens_per_step, dim=1)
 
-    def _cached_action(self, o: torch.Tensor) -> torch.Tensor:
-        """Embed step t into its slot, run the tokens not yet in the cache (one step, or the kept ones and the new
-        one after a slide) and read a_t."""
+    def _cached_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """Embed step t (raw obs (B, m)) into its slot, run the tokens not yet in the cache (one step, or the kept
+        ones and the new one after a slide) and read a_t."""
         model, tps, m = self.model, self.cfg.tokens_per_step, self.cfg.obs_dim
         j = self.n_slots
-        x, _ = model.embed(o[:, None], self.last_action[:, None], self.last_has[:, None], self._ones)
+        o = torch.addcmul(self._o_shift, obs, self._o_scale)[:, None]
+        a = torch.addcmul(self._a_shift, self.last_action, self._a_scale)[:, None]
+        x, _ = model.embed(o, a, None if self._all_have else self.last_has[:, None], self._ones, batchnormed=True)
         self.emb[:, j * tps:(j + 1) * tps] = x
         self.n_slots = j + 1
         lo, hi = self.cache.length, (j + 1) * tps  # tokens [lo, hi) are new to the cache
@@ -200,7 +207,10 @@ class StudentPolicy:
             x = self.emb[:, lo:hi] + model.pos_emb.weight[lo:hi]
             attend = None if T == 1 or lo == 0 else model.attend_mask(self._ones.expand(-1, hi), T)
             causal = lo == 0 and T > 1
-        pred = model.run_blocks(x, attend, self.cache, causal=causal, last_only=True, weights=self._weights)
+        # a window that is now full slides (and restarts its cache) next step: a recompute need not fill the cache
+        keep = lo > 0 or self.speculative or self.n_slots < self.capacity
+        pred = model.run_blocks(x, attend, self.cache if keep else None, causal=causal, last_only=True,
+                                weights=self._weights)
         self.cache.length = hi
         if not self.speculative:
             return pred[:, -1, m:]
@@ -216,8 +226,9 @@ class StudentPolicy:
         pred = model.run_blocks(x_hat + pos, attend, self.cache, last_only=True, weights=self._weights)
         return pred[:, -1, m:]
 
-    def _recompute_action(self, o: torch.Tensor) -> torch.Tensor:
+    def _recompute_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The reference: a full forward pass over the window (no cache)."""
+        o = (obs - self._o_mean) / self._o_std
         j = self.n_slots
         self.obs[:, j], self.prev_action[:, j], self.prev_has[:, j] = o, self.last_action, self.last_has
         n, m = j + 1, self.cfg.obs_dim

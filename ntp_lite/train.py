@@ -43,7 +43,7 @@ from ntp_lite.config import (
 )
 from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
 from ntp_lite.policy import CHECKPOINT_FORMAT, CHECKPOINT_META_KEY
-from ntp_lite.tokens import EpisodeWindows, Normalizer, prediction_errors
+from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
 
 DEVICES = ("auto", "cpu", "cuda")
 LOG_FIELDS = ("step", "stage", "lr", "train_loss", "val_prediction_error", "val_state_error", "val_action_error",
@@ -378,10 +378,39 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
         torch.use_deterministic_algorithms(prev_det)
 
 
-def _param_groups(model: NTPTransformer, weight_decay: float) -> list[dict]:
+def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     decay = [p for n, p in model.named_parameters() if p.dim() >= 2]
     no_decay = [p for n, p in model.named_parameters() if p.dim() < 2]
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW (weight decay on matrices only) in its fused kernel: one pass over all parameters instead of a dozen
+    small ops per tensor (about 7% of a CPU step for the default model). Deterministic, like the per-tensor one."""
+    return torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas, fused=True)
+
+
+def train_step(model: NTPTransformer, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig,
+               world: int = 1) -> torch.Tensor:
+    """One optimizer step on ``batch`` (this process's slice of the global batch) -> the global batch's loss.
+
+    The loss is the masked mean of paper eq. 3 over the whole global batch, whatever the process count: the
+    squared errors are summed here and divided by the all-reduced count; gradients are all-reduced (summed)."""
+    pred, _ = model(*batch.inputs())
+    m = batch.loss_mask
+    sq = torch.where(m, pred - batch.targets, torch.zeros((), device=pred.device)).pow(2).sum()
+    count = _all_reduce(m.sum().to(torch.float32), world).clamp_min(1)
+    loss = sq / count
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if world > 1:
+        for p in model.parameters():
+            if p.grad is not None:
+                torch.distributed.all_reduce(p.grad)
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    opt.step()
+    return _all_reduce(loss.detach().clone(), world)
 
 
 def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device, rank, world, run_hash, resume,
@@ -390,7 +419,7 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
 
     torch.manual_seed(cfg.seed)
     model = NTPTransformer(cfg.model).to(device)
-    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas, foreach=False)
+    opt = make_optimizer(model, cfg)
     start = 0
     state_path, log_path = workdir / "train_state.safetensors", workdir / "log.csv"
     if resume and state_path.is_file():
@@ -424,22 +453,7 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
         idx = np.random.default_rng([cfg.seed, step]).integers(0, len(w), cfg.batch_size)
         b = w.batch(idx[rank::world], predict_actions=stage != "pretrain").to(device)
         torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)  # dropout stream: a function of the step
-        pred, _ = model(*b.inputs())
-        m = b.loss_mask
-        diff = torch.where(m, pred - b.targets, torch.zeros((), device=device))
-        sq = diff.pow(2).sum()
-        count = _all_reduce(m.sum().to(torch.float32), world).clamp_min(1)
-        loss = sq / count  # the global batch's masked mean (paper eq. 3), whatever the process count
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if world > 1:
-            for p in model.parameters():
-                if p.grad is not None:
-                    torch.distributed.all_reduce(p.grad)
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
-        last_loss = float(_all_reduce(loss.detach().clone(), world))
+        last_loss = float(train_step(model, opt, b, cfg, world))
         train_time += time.perf_counter() - t0
         samples += cfg.batch_size
         done = step + 1
@@ -562,5 +576,6 @@ def run_cli(args) -> dict:
     return r.to_dict()
 
 
-__all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "train", "evaluate", "learning_rate",
-           "split_episodes", "save_checkpoint", "load_model", "check_data_fits", "masked_mse", "mask_token_summary"]
+__all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "train", "train_step", "make_optimizer",
+           "evaluate", "learning_rate", "split_episodes", "save_checkpoint", "load_model", "check_data_fits",
+           "masked_mse", "mask_token_summary"]
