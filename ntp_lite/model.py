@@ -16,6 +16,12 @@ and its loss is the masked mean squared error of paper eq. 3.
 Padding: windows at an episode start are left-padded (``valid`` False). Padded tokens are never attended to, and
 positions are counted from the first valid token, so a padded window gives exactly the outputs of the shorter,
 unpadded one; this is what lets the policy's KV cache start every episode at position 0.
+
+Speed: one function, :func:`block`, computes a block for training, for a full forward pass and for the policy's
+cached steps (so there is one code path to test). At the policy's batch sizes the cost is per-operation overhead
+and weight reads, not arithmetic: matrices are applied as ``x @ W`` with ``W`` laid out (in, out), which the policy
+passes as contiguous copies (:meth:`NTPTransformer.inference_weights`, up to 2x faster on a few rows than the
+transposed parameters), and ``last_only`` runs the last layer past its keys and values for the last token only.
 """
 
 from __future__ import annotations
@@ -201,15 +207,13 @@ class Block(nn.Module):
         """(ln_1 w, b, W_qkv, b, W_proj, b, ln_2 w, b, W_fc, b, W_out, b) with matrices laid out (in, out).
 
         ``frozen=False``: transposed views of the parameters (gradients flow). ``frozen=True``: detached contiguous
-        copies, which small matrix products run up to twice as fast on (what the policy uses)."""
+        copies (a snapshot), which small matrix products run up to twice as fast on (what the policy uses)."""
         out = []
         for mod in (self.ln_1, self.attn.qkv, self.attn.proj, self.ln_2, self.mlp[0], self.mlp[2]):
-            w, b = mod.weight, mod.bias
-            if isinstance(mod, nn.Linear):
-                w = w.detach().t().contiguous() if frozen else w.t()
-            elif frozen:
-                w = w.detach()
-            out += [w, b.detach() if frozen else b]
+            w, b = (mod.weight.t() if isinstance(mod, nn.Linear) else mod.weight), mod.bias
+            if frozen:
+                w, b = w.detach().clone(memory_format=torch.contiguous_format), b.detach().clone()
+            out += [w, b]
         return tuple(out)
 
 
@@ -325,8 +329,9 @@ class NTPTransformer(nn.Module):
         """Detached, contiguous copies of the weights :meth:`run_blocks` needs (per block, then ln_f and head).
 
         A snapshot: taken again after the weights change (the policy takes one at every ``reset``)."""
-        return (tuple(b.weights(frozen=True) for b in self.blocks), self.ln_f.weight.detach(),
-                self.ln_f.bias.detach(), self.head.weight.detach().t().contiguous(), self.head.bias.detach())
+        return (tuple(b.weights(frozen=True) for b in self.blocks), self.ln_f.weight.detach().clone(),
+                self.ln_f.bias.detach().clone(), self.head.weight.detach().t().contiguous(),
+                self.head.bias.detach().clone())
 
     def run_blocks(self, x: torch.Tensor, attend: torch.Tensor | None = None, cache: KVCache | None = None, *,
                    causal: bool = False, last_only: bool = False, weights: tuple | None = None) -> torch.Tensor:

@@ -20,6 +20,13 @@ and the new one are recomputed in one pass into a fresh cache.
 For the nonaligned separate layout the action ``a_t`` is the model's output at the *next* observation token,
 so the policy appends its own predicted ``ô_{t+1}`` for one extra pass and then forgets it; its window
 therefore holds at most K - 1 real steps.
+
+What a cached step does (at batch 1 the cost is per-operation overhead and weight reads, not arithmetic): the
+z-scoring and the input BatchNorm are folded into one ``x * scale + shift``; each step's token embedding (which
+does not depend on the window) is kept, so a recompute only adds positions; matrices are contiguous inference
+copies (snapshotted at :meth:`StudentPolicy.reset`); the last layer runs past its keys and values for the last
+token only; bookkeeping (window starts) lives on the host, so a step syncs only to return its actions.
+Measured: ``bench/bench_policy.py`` (batch 1 and 35, one thread).
 """
 
 from __future__ import annotations

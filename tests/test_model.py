@@ -176,3 +176,49 @@ def test_model_card_front_matter_matches_the_built_model():
         assert card["parameters"]["sizes"][row["size"]] == row["params"], row["size"]
     assert card["licence"]
     assert card["config_hash"] == config_hash(TrainConfig.default())
+
+
+@pytest.mark.parametrize("layout,alignment", LAYOUTS)
+def test_inference_weights_and_last_only_give_the_full_forward_outputs(layout, alignment):
+    """The policy's fast path (contiguous weight copies, last token only) computes what forward computes."""
+    torch.manual_seed(0)
+    cfg = ModelConfig.tiny().replace(token_layout=layout, alignment=alignment)
+    model = NTPTransformer(cfg).eval()
+    obs, act, has = _inputs(cfg)
+    valid = torch.ones_like(has)
+    valid[0, :2] = False  # one padded window in the batch
+    with torch.no_grad():
+        pred, _ = model(obs, act, has, valid)
+        x, token_valid = model.embed(obs, act, has, valid)
+        x = x + model.pos_emb(model.positions(token_valid))
+        attend = model.attend_mask(token_valid)
+        frozen = model.inference_weights()
+        full = model.run_blocks(x, attend, weights=frozen)
+        last = model.run_blocks(x, attend, last_only=True, weights=frozen)
+    torch.testing.assert_close(full, pred, atol=1e-5, rtol=1e-5)
+    assert last.shape == (3, 1, cfg.token_dim)
+    torch.testing.assert_close(last[:, 0], pred[:, -1], atol=1e-5, rtol=1e-5)
+    assert all(w.is_contiguous() for blk in frozen[0] for w in blk)
+
+
+def test_batchnorm_affine_is_the_eval_transform_and_embed_accepts_it():
+    torch.manual_seed(0)
+    cfg = ModelConfig.tiny()
+    model = NTPTransformer(cfg)
+    with torch.no_grad():
+        model.bn_obs.running_mean.normal_()
+        model.bn_obs.running_var.uniform_(0.5, 2.0)
+        model.bn_obs.weight.uniform_(0.5, 1.5)
+    model.eval()
+    obs, act, has = _inputs(cfg)
+    valid = torch.ones_like(has)
+    so, to = model.bn_obs.affine()
+    sa, ta = model.bn_act.affine()
+    torch.testing.assert_close(obs * so + to, model.bn_obs(obs, valid), atol=1e-6, rtol=1e-6)
+    with torch.no_grad():
+        ref, _ = model.embed(obs, act, has, valid)
+        x, _ = model.embed(obs * so + to, act * sa + ta, has, valid, batchnormed=True)
+        all_real, _ = model.embed(obs, act, None, valid)  # prev_has None: every ā is real
+        all_real_ref, _ = model.embed(obs, act, torch.ones_like(has), valid)
+    torch.testing.assert_close(x, ref, atol=1e-6, rtol=1e-6)
+    assert torch.equal(all_real, all_real_ref)

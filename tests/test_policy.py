@@ -120,3 +120,20 @@ def test_from_checkpoint_round_trip_and_bad_input(tmp_path, normalizer):
         StudentPolicy.from_checkpoint(tmp_path / "junk.safetensors")
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         StudentPolicy.from_checkpoint(tmp_path / "missing.safetensors")
+
+
+def test_policy_snapshots_the_weights_at_reset(normalizer):
+    model = _model()
+    policy = StudentPolicy(model, normalizer)
+    stream = _obs_stream(4, 1)
+    policy.reset(1)
+    before = [policy.act(o) for o in stream]
+    with torch.no_grad():
+        model.head.bias.add_(1.0)  # e.g. more training after the policy was built
+    policy.reset(1)
+    after = [policy.act(o) for o in stream]
+    assert not np.allclose(before[0], after[0])
+    reference = StudentPolicy(model, normalizer, cache=False)
+    reference.reset(1)
+    for a, o in zip(after, stream, strict=True):
+        np.testing.assert_allclose(a, reference.act(o), atol=1e-5, rtol=1e-5)

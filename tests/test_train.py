@@ -17,7 +17,7 @@ from safetensors.torch import load_file
 from ntp_lite import cli
 from ntp_lite.config import ConfigError
 from ntp_lite.dataset import open_dataset, write_dataset
-from ntp_lite.model import ModelConfig, NTPTransformer
+from ntp_lite.model import ModelConfig, NTPTransformer, masked_mse
 from ntp_lite.policy import load_checkpoint
 from ntp_lite.tokens import EpisodeWindows, Normalizer, toy_gait_episodes
 from ntp_lite.train import (
@@ -167,3 +167,24 @@ def test_torchrun_two_cpu_processes_match_one(tmp_path, data, capsys):
         torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4, msg=k)
     assert r2["train_loss"] == pytest.approx(r1["train_loss"], rel=1e-4)
     assert r2["val_prediction_error"] == pytest.approx(r1["val_prediction_error"], rel=1e-4)
+
+
+def test_train_step_minimises_the_masked_loss_with_decay_on_matrices_only(data):
+    from ntp_lite.train import make_optimizer, train_step
+
+    cfg = TrainConfig.tiny()
+    torch.manual_seed(0)
+    model = NTPTransformer(cfg.model).train()
+    opt = make_optimizer(model, cfg)
+    decay, no_decay = opt.param_groups
+    assert decay["weight_decay"] == cfg.weight_decay and no_decay["weight_decay"] == 0.0
+    assert all(p.dim() >= 2 for p in decay["params"]) and all(p.dim() < 2 for p in no_decay["params"])
+    eps = open_dataset(data).episodes
+    windows = EpisodeWindows(eps, cfg.model, Normalizer.from_episodes(eps))
+    b = windows.batch(np.arange(0, len(windows), 7))
+    before = masked_mse(model(*b.inputs())[0], b.targets, b.loss_mask).item()
+    loss = train_step(model, opt, b, cfg)
+    assert loss.item() == pytest.approx(before, rel=1e-5)  # the step reports the loss it minimised
+    for _ in range(20):
+        train_step(model, opt, b, cfg)
+    assert masked_mse(model(*b.inputs())[0], b.targets, b.loss_mask).item() < before
