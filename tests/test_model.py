@@ -16,13 +16,7 @@ LAYOUTS = [("concat", "aligned"), ("separate", "aligned"), ("separate", "nonalig
 CARD = Path(__file__).resolve().parents[1] / "data_cards" / "model_card.md"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny models run fastest on one thread (and the test machine is shared)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _inputs(cfg: ModelConfig, B: int = 3, T: int | None = None, seed: int = 0):

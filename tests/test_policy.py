@@ -15,13 +15,7 @@ from ntp_lite.train import TrainConfig, save_checkpoint
 LAYOUTS = [("concat", "aligned"), ("separate", "aligned"), ("separate", "nonaligned")]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny models run fastest on one thread (and the test machine is shared)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -9,14 +9,7 @@ import torch
 from ntp_lite.model import ModelConfig, ModelError
 from ntp_lite.tokens import EpisodeWindows, Normalizer, TokenError, split_prediction, toy_gait_episodes
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny models run fastest on one thread (and the test machine is shared)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
