@@ -17,6 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from ntp_lite.config import ConfigError, for_preset
+from ntp_lite.robot import build_model
 from ntp_lite.sim import DigitEnv, EnvConfig, yaw_of
 from ntp_lite.teacher import Teacher, TeacherConfig
 
@@ -138,7 +139,8 @@ def bootstrap_ci(x: np.ndarray, n: int = 2000, seed: int = 0, level: float = 0.9
 
 def run_batch(policy: BatchPolicy, commands: np.ndarray, env_cfg: EnvConfig) -> dict:
     """Roll out one batch of envs in lockstep under ``policy``; returns per-episode traces."""
-    envs = [DigitEnv(env_cfg) for _ in range(len(commands))]
+    model = build_model(env_cfg.robot)  # one compiled model; each env has its own MjData
+    envs = [DigitEnv(env_cfg, model=model) for _ in range(len(commands))]
     obs = np.stack([e.reset(options={"command": tuple(c)})[0] for e, c in zip(envs, commands, strict=True)])
     policy.reset(envs)
     T = env_cfg.max_steps

@@ -304,7 +304,7 @@ def rollout(cfg: RolloutConfig, out: str | Path, *, seed: int = 0, jobs: int = 1
                "dataset": str(out), "kept": result.episodes_written, "shards_done": len(result.shards_done),
                "shards_skipped": len(result.shards_skipped)}
     if result.shards_done:
-        n_new = sum(1 for r in result.records)  # attempts covered by this call
+        n_new = len(result.records)  # attempts in the shards this call covered (done or skipped)
         done_frac = len(result.shards_done) / max(1, len(result.shards_done) + len(result.shards_skipped))
         metrics["episodes_per_hour"] = float(n_new * done_frac / wall * 3600.0)
     if result.finalized:
