@@ -1,5 +1,5 @@
 import sys
 
-from ntp_lite.cli import main
+from ntp_lite.cli import console
 
-sys.exit(main())
+sys.exit(console())

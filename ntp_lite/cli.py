@@ -64,5 +64,16 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def console(argv: list[str] | None = None) -> int:
+    """``python -m ntp_lite``: ``main`` with the kit's bad-input errors as one line on stderr and exit status 2."""
+    try:
+        return main(argv)
+    except ValueError as e:  # ConfigError, DatasetError, CheckpointError, ...: the message names the flag/field/file
+        if not type(e).__module__.startswith("ntp_lite"):
+            raise
+        print(f"ntp_lite: error: {e}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console())

@@ -91,6 +91,14 @@ class RolloutConfig:
     floor_dampratio_range: tuple[float, float] = (0.5, 1.0)
     shard_size: int = 50
     fixed_command: tuple[float, float, float] | None = None
+    # recovery data (DART-style noise injection): per episode a σ is drawn from action_noise_levels; the executed
+    # target is the teacher's target plus Ornstein-Uhlenbeck noise (stationary std σ [rad], time constant τ [s])
+    # on every joint, while the recorded action stays the teacher's clean target
+    action_noise_levels: tuple[float, ...] = (0.0,)
+    action_noise_tau: float = 0.1
+    # start states: per episode a zero-command warm-up is drawn from warmup_levels (0 = start walking from rest at
+    # t = 0); empty = every episode uses ``warmup``
+    warmup_levels: tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.source not in SOURCES:
@@ -99,8 +107,15 @@ class RolloutConfig:
             raise ConfigError(f"RolloutConfig.episodes: {self.episodes!r}; expected >= 1")
         if not (0.0 <= self.push_probability <= 1.0):
             raise ConfigError(f"RolloutConfig.push_probability: {self.push_probability!r}; expected [0, 1]")
-        if self.warmup < 0 or self.warmup >= self.env.episode_seconds:
-            raise ConfigError(f"RolloutConfig.warmup: {self.warmup!r}; expected [0, episode_seconds)")
+        for w in (self.warmup, *self.warmup_levels):
+            if not (np.isfinite(w) and 0 <= w < self.env.episode_seconds):
+                raise ConfigError(f"RolloutConfig.warmup: {w!r} s; expected [0, {self.env.episode_seconds}) "
+                                  "(0 = start walking at t = 0)")
+        if not self.action_noise_levels or not all(np.isfinite(v) and v >= 0 for v in self.action_noise_levels):
+            raise ConfigError(f"RolloutConfig.action_noise_levels: {self.action_noise_levels!r}; expected one or "
+                              "more finite sigmas >= 0 [rad]")
+        if not (np.isfinite(self.action_noise_tau) and self.action_noise_tau > 0):
+            raise ConfigError(f"RolloutConfig.action_noise_tau: {self.action_noise_tau!r}; expected > 0 s")
         if self.shard_size < 1:
             raise ConfigError(f"RolloutConfig.shard_size: {self.shard_size!r}; expected >= 1")
         if self.command_changes < 0:
@@ -123,15 +138,21 @@ class RolloutConfig:
             # the normal is clipped at 0 in vx; 30 % of episodes instead draw vx ~ U(-0.5, 0) (teacher.md §9)
             cmds = CommandRange(mean=(0.3, 0.0, 0.0), std=(0.3, 0.08, 0.25), lo=(0.0, -0.15, -0.5),
                                 hi=(0.8, 0.15, 0.5), backward_fraction=0.3)
+            # no action noise: the model-based variant withholds its actions, noise would only blur its states
             return dataclasses.replace(base, source=source, commands=cmds, randomize=True,
-                                       episodes=max(1, base.episodes // 2))
+                                       episodes=max(1, base.episodes // 2), action_noise_levels=(0.0,))
         if source not in SOURCES:
             raise ConfigError(f"RolloutConfig.source: unknown source {source!r}; expected one of {SOURCES}")
         return dataclasses.replace(base, source=source)
 
+    # the recovery-data mix of the default and paper presets: per episode one noise level (a quarter of the
+    # episodes clean) and one start (from rest, or after 1 s of stepping in place); see data_cards/teacher_rollouts.md
+    NOISE_MIX = (0.0, 0.01, 0.02, 0.03)
+    WARMUP_MIX = (0.0, 1.0)
+
     @classmethod
     def default(cls) -> RolloutConfig:
-        return cls()
+        return cls(action_noise_levels=cls.NOISE_MIX, warmup_levels=cls.WARMUP_MIX)
 
     @classmethod
     def tiny(cls) -> RolloutConfig:
@@ -139,7 +160,7 @@ class RolloutConfig:
 
     @classmethod
     def paper(cls) -> RolloutConfig:
-        return cls(episodes=10_000, shard_size=100)
+        return cls(episodes=10_000, shard_size=100, action_noise_levels=cls.NOISE_MIX, warmup_levels=cls.WARMUP_MIX)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -162,14 +183,19 @@ def _draw_episode(cfg: RolloutConfig, seed: int) -> dict:
     """Every random draw of one episode, from its seed alone."""
     rng = np.random.default_rng([seed, SOURCES.index(cfg.source)])  # sources never share draws
     dur = cfg.env.episode_seconds
+    noise_rng = np.random.default_rng([seed, SOURCES.index(cfg.source), 1])  # its own stream: clean draws unchanged
+    warmup = float(cfg.warmup_levels[noise_rng.integers(len(cfg.warmup_levels))]) if cfg.warmup_levels else cfg.warmup
     if cfg.fixed_command is not None:
-        schedule = [[0.0, 0.0, 0.0, 0.0], [cfg.warmup, *map(float, cfg.fixed_command)]]
+        schedule = [[0.0, 0.0, 0.0, 0.0], [warmup, *map(float, cfg.fixed_command)]]
     else:
-        schedule = [[0.0, 0.0, 0.0, 0.0], [cfg.warmup, *cfg.commands.sample(rng).tolist()]]
+        schedule = [[0.0, 0.0, 0.0, 0.0], [warmup, *cfg.commands.sample(rng).tolist()]]
         if cfg.command_changes:
-            times = np.sort(rng.uniform(cfg.warmup + 1.0, dur, size=cfg.command_changes))
+            times = np.sort(rng.uniform(warmup + 1.0, dur, size=cfg.command_changes))
             schedule += [[float(t), *cfg.commands.sample(rng).tolist()] for t in times]
     draws = {"schedule": schedule}  # rows (t [s], vx, vy, yaw rate), the raw command before smoothing
+    sigma = float(cfg.action_noise_levels[noise_rng.integers(len(cfg.action_noise_levels))])
+    if sigma > 0:
+        draws["action_noise"] = {"sigma": sigma, "tau": cfg.action_noise_tau, "seed": [int(seed), 1]}
     if rng.random() < cfg.push_probability:
         ang = rng.uniform(-np.pi, np.pi)
         f = rng.uniform(*cfg.push_force)
@@ -184,6 +210,24 @@ def _draw_episode(cfg: RolloutConfig, seed: int) -> dict:
         draws["floor_solimp"] = [float(rng.uniform(0.80, 0.95)), float(rng.uniform(0.95, 0.995)),
                                  float(rng.uniform(0.001, 0.01)), 0.5, 2.0]
     return draws
+
+
+def ou_noise(spec: dict | None, n: int, dt: float, dim: int = ACTION_DIM) -> np.ndarray:
+    """(n, dim) Ornstein-Uhlenbeck noise, exact discretisation, started from its stationary law; zeros if no spec.
+
+    x[k+1] = a·x[k] + σ·sqrt(1 - a²)·ξ, a = exp(-dt/τ), so every sample has std σ and correlation time τ.
+    """
+    if not spec:
+        return np.zeros((n, dim))
+    rng = np.random.default_rng(spec["seed"])
+    sigma, a = spec["sigma"], np.exp(-dt / spec["tau"])
+    xi = rng.standard_normal((n, dim))
+    x = np.empty((n, dim))
+    x[0] = sigma * xi[0]
+    b = sigma * np.sqrt(1.0 - a * a)
+    for k in range(1, n):
+        x[k] = a * x[k - 1] + b * xi[k]
+    return x
 
 
 def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: bool = False):
@@ -204,6 +248,7 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     seg = 1
     push = draws.get("push")
     fell, fall_time = False, None
+    noise = ou_noise(draws.get("action_noise"), n, cfg.env.control_dt)
     for k in range(n):
         t = k * cfg.env.control_dt
         while seg < len(schedule) and t >= schedule[seg][0] - 1e-9:
@@ -221,8 +266,9 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
         cmd_l.append(env.command.copy())
         u_l.append(tinfo["foothold"])
         st_l.append(tinfo["stance"])
-        obs, _, terminated, truncated, info = env.step(targets)
-        act_l.append(info["action"])
+        obs, _, terminated, truncated, info = env.step(targets + noise[k])
+        # the recorded action is the teacher's clean target (clipped as the env clips), never the noisy one
+        act_l.append(np.clip(targets, env.action_low, env.action_high))
         if record_frames:
             frames.append(env.render())
         if terminated:
@@ -234,7 +280,8 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     meta = {
         "origin": "teacher:alip" if complete else f"model_based:{'randomized' if cfg.randomize else 'default'}",
         "seed": int(seed), "command_schedule": schedule, "licence": "MIT", "fell": fell, "fall_time_s": fall_time,
-        "push": push, "randomization": {k: v for k, v in draws.items() if k not in ("schedule", "push")},
+        "push": push, "action_noise": draws.get("action_noise"),
+        "randomization": {k: v for k, v in draws.items() if k not in ("schedule", "push", "action_noise")},
         "generator_config_hash": config_hash(cfg, draws),
     }
     res = EpisodeResult(
@@ -243,11 +290,11 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
         base_pos=np.asarray(pos_l), base_vel_heading=np.asarray(vel_l), yaw=np.asarray(yaw_l),
         command=np.asarray(cmd_l), footholds=np.asarray(u_l), stance=np.asarray(st_l), fell=fell,
         fall_time=fall_time)
-    res.episode.meta.update(velocity_metrics(res, cfg))
+    res.episode.meta.update(velocity_metrics(res, cfg, warmup=schedule[1][0]))
     return res, (frames if record_frames else None)
 
 
-def velocity_metrics(res: EpisodeResult, cfg: RolloutConfig) -> dict:
+def velocity_metrics(res: EpisodeResult, cfg: RolloutConfig, warmup: float | None = None) -> dict:
     """Planar velocity error against the filtered command, after the first second of walking [m/s].
 
     ``velocity_error``: mean over t > warmup + 1 s of ‖v̄(t) − c(t)‖, where v̄ is the planar base velocity in the
@@ -263,7 +310,8 @@ def velocity_metrics(res: EpisodeResult, cfg: RolloutConfig) -> dict:
         return {"velocity_error": None, "velocity_error_instant": None, "achieved_vx": None}
     kernel = np.ones(win) / win
     vbar = np.stack([np.convolve(v[:, i], kernel, mode="full")[: len(v)] for i in range(2)], axis=1)
-    mask = t > cfg.warmup + 1.0 + win * dt
+    warmup = cfg.warmup if warmup is None else warmup  # the episode's own warm-up when drawn from warmup_levels
+    mask = t > warmup + 1.0 + win * dt
     cmd = res.command[:, :2]
     if not mask.any():
         return {"velocity_error": None, "velocity_error_instant": None, "achieved_vx": None}
@@ -345,6 +393,12 @@ def add_cli_arguments(parser) -> None:
                         help="fixed command vx,vy,yaw_rate after the warm-up; write negatives as --command=-0.5,0,0")
     parser.add_argument("--push-probability", type=float, default=None, help="share of episodes with one push")
     parser.add_argument("--seconds", type=float, default=None, help="episode length [s] (default: preset)")
+    parser.add_argument("--action-noise", type=float, default=None, metavar="SIGMA",
+                        help="OU noise σ [rad] (τ 0.1 s) on every executed target in every episode; the recorded "
+                             "action stays the clean target (default: the preset's per-episode mix)")
+    parser.add_argument("--warmup", type=float, default=None, metavar="SECONDS",
+                        help="zero-command warm-up before walking, every episode; 0 = start walking at t = 0 "
+                             "(default: the preset's per-episode mix)")
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
     parser.add_argument("--shard", default=None, help="run only shards k with k %% n == i, as i/n")
 
@@ -360,6 +414,15 @@ def run_cli(args) -> dict:
         over["push_probability"] = args.push_probability
     if args.seconds is not None:
         over["env"] = dataclasses.replace(cfg.env, episode_seconds=args.seconds)
+    if args.action_noise is not None:
+        if not (np.isfinite(args.action_noise) and args.action_noise >= 0):
+            raise ConfigError(f"--action-noise: {args.action_noise!r}; expected a finite σ >= 0 [rad]")
+        over["action_noise_levels"] = (float(args.action_noise),)
+    if args.warmup is not None:
+        seconds = over.get("env", cfg.env).episode_seconds
+        if not (np.isfinite(args.warmup) and 0 <= args.warmup < seconds):
+            raise ConfigError(f"--warmup: {args.warmup!r}; expected [0, {seconds}) s (0 = start walking at t = 0)")
+        over["warmup"], over["warmup_levels"] = float(args.warmup), ()
     cfg = dataclasses.replace(cfg, **over)
     tag = f"{cfg.source}-{config_hash(cfg, args.seed)}"
     shard = _parse_shard(args.shard) if args.shard else None

@@ -1,18 +1,24 @@
 """A training-free walking teacher: ALIP one-step foot placement emitting 20 joint position targets at 50 Hz.
 
-Design: ``shared/design/teacher.md`` (section numbers below refer to it). Per 50 Hz tick:
+Design: ``data_cards/teacher_rollouts.md`` and the README (section numbers below follow the kit's teacher design
+notes). Per 50 Hz tick:
 
-1. gait clock (§3.1): fixed step period T, stance switch at s >= 1 or on swing-foot touchdown after s > 0.5;
+1. gait clock (§3.1): nominal step period T, stance switch at s >= 1 or on swing-foot touchdown after s > 0.5; the
+   clock runs faster while the planned foothold is clipped (step-time adaptation, ``step_hurry``);
 2. privileged state (§3.2): CoM c, CoM velocity ċ, stance sole point p_st, angular momentum about the stance point
    L = L_com + M·(c - p_st) × ċ, all in the measured heading frame;
 3. ALIP prediction to the end of the step and the foothold u that gives the desired end-of-next-step momentum
    (§3.3-3.4), with a velocity integrator on v_x (§3.5);
-4. a cosine swing trajectory to u (§3.6), heading integration with the measured step duration (§3.7);
+4. a cosine swing trajectory to u (§3.6) with task-space feedback on the measured swing foot (``swing_feedback``),
+   heading integration with the measured step duration (§3.7);
 5. per-leg damped-least-squares IK from a torso target (the stance hip becomes the torso attitude and height
    controller, §3.8-3.9), with the tarsus column folded into the knee (tarsus = c0 - knee);
 6. feed-forward torques folded into the targets as q* = q_IK + τ/kp (§3.10); counter-swinging arms (§3.11).
 
-The teacher reads privileged simulator state (a teacher may); the student only ever sees SPEC §5's observation.
+Steps 1 and 4's feedback terms are what let the teacher survive joint-level errors (noise on its targets): with
+both off it falls in 42 / 60 episodes at OU σ 0.03 rad, with both on in 10 / 60 (README, "The teacher's basin").
+
+The teacher reads privileged simulator state (a teacher may); the student only ever sees the 49-d observation.
 ``act`` makes no random draws: given the model, the config and the state it is deterministic.
 """
 
@@ -59,6 +65,13 @@ class TeacherConfig:
     arm_swing_limit: float = 0.2  # [rad]
     slew_linear: float = 10.0  # command slew limit [m/s²] (after the env's 0.15 s low-pass)
     slew_yaw: float = 10.0  # [rad/s²]
+    # task-space feedback on the swing foot: the IK target is the planned point plus swing_feedback × (last tick's
+    # target − the foot's measured position), so servo lag and joint errors are corrected within the step
+    # (README, "The teacher's basin": σ 0.03 rad noise 24 / 30 falls without, 7 / 30 with 1.0)
+    swing_feedback: float = 1.0
+    # step-time adaptation: while the planned foothold is clipped (beyond max_step_x or step_y_range, or crossing)
+    # the gait clock runs (1 + step_hurry) times faster, so the foot lands before the state drifts further
+    step_hurry: float = 0.6
 
     def __post_init__(self):
         for name in ("step_period", "step_width", "torso_height", "alip_height", "swing_land", "ik_damping",
@@ -69,6 +82,10 @@ class TeacherConfig:
             raise ConfigError(f"TeacherConfig.swing_apex: {self.swing_apex!r}; expected [0, 0.15] m")
         if self.alip_height >= self.torso_height + 0.05:
             raise ConfigError(f"TeacherConfig.alip_height: {self.alip_height!r} must be below torso_height")
+        if not (0.0 <= self.step_hurry <= 3.0):
+            raise ConfigError(f"TeacherConfig.step_hurry: {self.step_hurry!r}; expected [0, 3]")
+        if not (0.0 <= self.swing_feedback <= 3.0):
+            raise ConfigError(f"TeacherConfig.swing_feedback: {self.swing_feedback!r}; expected [0, 3]")
         lo, hi = self.step_y_range
         if not (0 < lo < hi):
             raise ConfigError(f"TeacherConfig.step_y_range: {self.step_y_range!r}; expected 0 < lo < hi")
@@ -115,6 +132,8 @@ class Teacher:
         self.vx_samples: list[float] = []
         self.cmd = np.zeros(3)
         self.steps_taken = 0
+        self.prev_sw = None  # last tick's swing-foot target (swing_feedback)
+        self.phase = 0.0
 
     def _slew(self, command) -> np.ndarray:
         c = np.asarray(command, float)
@@ -140,7 +159,7 @@ class Teacher:
         mujoco.mj_forward(m, data)  # fresh kinematics, CoM and momenta for the current state
 
         # --- 3.1 gait clock ----------------------------------------------------------------------------------------
-        s = (t - self.t0) / T
+        s = self.phase
         swing = 1 - self.stance
         if s >= 1.0 - 1e-9 or (s > cfg.touchdown_after and self._swing_contact(data, swing)):
             t_step = t - self.t0
@@ -151,6 +170,7 @@ class Teacher:
             self.psi_star += wz * t_step
             self.stance, swing = swing, self.stance
             self.t0, s, self.d0 = t, 0.0, None
+            self.phase = 0.0
             self.vx_samples = []
             self.steps_taken += 1
         sigma = 1.0 if self.stance == 0 else -1.0
@@ -182,6 +202,10 @@ class Teacher:
         Lx_star = -M * H * vy - sigma * 0.5 * M * H * cfg.step_width * w * S / (1.0 + C)
         ux = x_e - (Ly_star - C * Ly_e) / (MHw * S)
         uy = y_e + (Lx_star - C * Lx_e) / (MHw * S)
+        lo, hi = cfg.step_y_range
+        uy_side = -sigma * uy  # > 0: on the swing foot's own side
+        excess = max(uy_side - hi, lo - uy_side, abs(ux) - cfg.max_step_x, 0.0)
+        self.phase = s + 0.02 / T * (1.0 + (cfg.step_hurry if excess > 0 else 0.0))  # the clock for the next tick
         ux = float(np.clip(ux, -cfg.max_step_x, cfg.max_step_x))
         lo, hi = cfg.step_y_range
         uy = -sigma * float(np.clip(abs(uy), lo, hi)) if np.sign(uy) == -sigma else -sigma * lo
@@ -194,6 +218,10 @@ class Teacher:
         p_sw_star = p_st + Rh @ np.array([d[0], d[1], 0.0])
         p_sw_star[2] = p_st[2] + cfg.swing_apex * np.sin(np.pi * min(s, 1.0)) - 0.01 * s
         R_sw_star = _rotz(self.psi_star + 0.5 * wz * T)
+        p_sw_cmd = p_sw_star.copy()
+        if self.prev_sw is not None and s > 0:  # not on the tick the legs swap roles
+            p_sw_cmd += cfg.swing_feedback * (self.prev_sw - p_sw)
+        self.prev_sw = p_sw_star.copy()
 
         # --- 3.8-3.9 torso target and IK ------------------------------------------------------------------------
         base = np.array([data.qpos[0], data.qpos[1], p_st[2] + cfg.torso_height])
@@ -201,7 +229,7 @@ class Teacher:
         R_st = data.site_xmat[self.idx.foot_sites[self.stance]].reshape(3, 3).copy()
         targets_pose = [None, None]
         targets_pose[self.stance] = (p_st, R_st)
-        targets_pose[swing] = (p_sw_star, R_sw_star)
+        targets_pose[swing] = (p_sw_cmd, R_sw_star)
         q_leg, ik_err = self._ik(data, base, base_quat, targets_pose)
 
         # --- 3.10 feed-forward folded into targets ---------------------------------------------------------------

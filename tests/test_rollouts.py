@@ -22,6 +22,8 @@ from ntp_lite.rollouts import (
     EpisodeMaker,
     EpisodeResult,
     RolloutConfig,
+    _draw_episode,
+    ou_noise,
     rollout,
     run_episode,
     velocity_metrics,
@@ -290,12 +292,15 @@ def _check_card_against_code(source: str, card: dict) -> None:
         assert size == {"episodes": cfg.episodes, "episode_seconds": cfg.env.episode_seconds,
                         "warmup_seconds": cfg.warmup, "frames_per_episode": cfg.env.max_steps,
                         "shard_size": cfg.shard_size}, (source, preset)
+        assert card["start_warmups_s"][preset] == list(cfg.warmup_levels), (source, preset)
+        assert card["action_noise"]["sigma_levels_rad"][preset] == list(cfg.action_noise_levels), (source, preset)
         assert card["config_hash"][preset] == config_hash(cfg), (
             f"{CARDS[source].name}: config_hash.{preset} is stale; the code's is {config_hash(cfg)}")
     cfg = RolloutConfig.for_source(source, "default")
     assert card["episode_seconds"] == cfg.env.episode_seconds and card["warmup_seconds"] == cfg.warmup
     assert card["physics_dt_s"] == cfg.env.robot.timestep and card["dt_s"] == cfg.env.control_dt
     assert card["command_filter_tau_s"] == cfg.env.command_tau
+    assert card["action_noise"]["tau_s"] == cfg.action_noise_tau
     assert (cfg.push_probability == 0) == (card["pushes"] == "none")
     cr, rng_ = cfg.commands, card["command_ranges"]
     assert list(cr.mean) == card["command_mean"] and list(cr.std) == card["command_std"]
@@ -360,3 +365,86 @@ def test_model_based_card_matches_code_and_tiny_artifact(model_based_ds):
 
 def test_command_range_defaults_are_the_teacher_card():
     assert CommandRange() == RolloutConfig.for_source("teacher", "default").commands
+
+
+# ----------------------------------------------------------------------------------------------------
+# recovery data: action noise and start states
+def test_ou_noise_has_its_sigma_and_correlation_time_and_is_seeded():
+    spec = {"sigma": 0.05, "tau": 0.1, "seed": [3, 1]}
+    x = ou_noise(spec, 20_000, 0.02, dim=4)
+    assert x.std() == pytest.approx(0.05, rel=0.08)
+    lag1 = np.mean([np.corrcoef(x[:-1, j], x[1:, j])[0, 1] for j in range(4)])
+    assert lag1 == pytest.approx(np.exp(-0.02 / 0.1), abs=0.02)
+    np.testing.assert_array_equal(x, ou_noise(spec, 20_000, 0.02, dim=4))
+    assert not ou_noise(None, 5, 0.02).any()
+
+
+def test_noisy_episode_executes_noise_but_records_the_clean_target(env, monkeypatch):
+    executed = []
+    step = env.step
+
+    def recording_step(action):
+        executed.append(np.asarray(action, float).copy())
+        return step(action)
+
+    monkeypatch.setattr(env, "step", recording_step)
+    cfg = _tiny("teacher", action_noise_levels=(0.05,))
+    res, _ = run_episode(env, cfg, seed=3)
+    ep = res.episode
+    assert ep.meta["action_noise"] == {"sigma": 0.05, "tau": 0.1, "seed": [3, 1]}
+    noise = ou_noise(ep.meta["action_noise"], cfg.env.max_steps, cfg.env.control_dt)[: len(executed)]
+    clean = np.asarray(executed) - noise  # what the teacher asked for
+    np.testing.assert_allclose(ep.action, np.clip(clean, env.action_low, env.action_high).astype(np.float32),
+                               atol=1e-6)
+    assert np.abs(np.asarray(executed) - ep.action).max() > 0.02  # the noise did reach the servos
+
+
+def test_noise_and_warmup_are_drawn_per_episode_from_the_mix():
+    cfg = _tiny("teacher", action_noise_levels=(0.0, 0.03), warmup_levels=(0.0, 0.5))
+    draws = [_draw_episode(cfg, s) for s in range(40)]
+    sig = {d.get("action_noise", {}).get("sigma", 0.0) for d in draws}
+    warm = {d["schedule"][1][0] for d in draws}
+    assert sig == {0.0, 0.03} and warm == {0.0, 0.5}
+    # the clean draws (commands, pushes) do not depend on the noise mix
+    plain = _tiny("teacher")
+    assert [d["schedule"][1][1:] for d in draws] == [_draw_episode(plain, s)["schedule"][1][1:] for s in range(40)]
+
+
+def test_noisy_rollout_same_seed_same_bytes(tmp_path):
+    cfg = _tiny("teacher", action_noise_levels=(0.04,), warmup=0.0)
+    rollout(cfg, tmp_path / "a", seed=5, progress=False)
+    rollout(cfg, tmp_path / "b", seed=5, progress=False)
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    ds = open_dataset(tmp_path / "a")
+    assert ds.info["ntp"]["config"]["action_noise_levels"] == [0.04]
+    assert all(ep.meta["action_noise"]["sigma"] == 0.04 and ep.meta["command_schedule"][1][0] == 0.0
+               for ep in ds.episodes)
+
+
+def test_cli_action_noise_and_warmup_reach_the_episodes(tmp_path, capsys):
+    cli.main(["rollout", "--preset", "tiny", "--action-noise", "0.03", "--warmup", "0", "--episodes", "1",
+              "--out", str(tmp_path)])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    ds = open_dataset(out["dataset"])
+    ep = ds.episodes[0]
+    assert ep.meta["action_noise"]["sigma"] == 0.03 and ep.meta["command_schedule"][1][0] == 0.0
+
+
+@pytest.mark.parametrize("flag, value", [("--action-noise", "-0.01"), ("--action-noise", "nan"),
+                                         ("--action-noise", "inf"), ("--warmup", "-1"), ("--warmup", "30"),
+                                         ("--warmup", "nan")])
+def test_bad_noise_and_warmup_flags_are_one_clear_line(tmp_path, flag, value):
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "ntp_lite", "rollout", "--preset", "tiny", f"{flag}={value}",
+                          "--out", str(tmp_path)], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert flag in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "datasets").exists()
+
+
+@pytest.mark.parametrize("field, value", [("action_noise_levels", (-0.1,)), ("action_noise_levels", ()),
+                                          ("action_noise_tau", 0.0), ("warmup_levels", (0.0, 99.0))])
+def test_bad_noise_config_names_the_field(field, value):
+    with pytest.raises(ConfigError, match=f"RolloutConfig.{field.replace('_levels', '') if 'warmup' in field else field}"):
+        _tiny("teacher", **{field: value})

@@ -222,7 +222,64 @@ def test_arms_counter_swing_against_the_opposite_leg(env):
 
 
 @pytest.mark.parametrize("field, value", [("step_period", 0.0), ("swing_apex", 0.3), ("alip_height", 2.0),
-                                          ("step_y_range", (0.5, 0.1))])
+                                          ("step_y_range", (0.5, 0.1)), ("swing_feedback", -1.0),
+                                          ("step_hurry", 5.0)])
 def test_bad_teacher_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         TeacherConfig(**{field: value})
+
+
+# ----------------------------------------------------------------------------------------------------
+# the feedback that lets the teacher recover from joint-level errors
+def _noisy_falls(cfg: TeacherConfig, sigma: float, seeds) -> int:
+    from ntp_lite.rollouts import RolloutConfig, run_episode
+
+    rc = dataclasses.replace(RolloutConfig.default(), teacher=cfg, action_noise_levels=(sigma,), warmup_levels=(),
+                             env=dataclasses.replace(EnvConfig.default(), episode_seconds=6.0))
+    env = DigitEnv(rc.env)
+    try:
+        return sum(run_episode(env, rc, seed)[0].fell for seed in seeds)
+    finally:
+        env.close()
+
+
+def test_swing_feedback_and_step_hurry_make_the_teacher_survive_noise():
+    """OU σ 0.03 rad on all 20 targets, 6 s, 8 fixed seeds: the default teacher falls far less than with its
+    two feedback terms off (README "The teacher's basin" has the 60-episode numbers)."""
+    seeds = range(8)
+    plain = dataclasses.replace(TeacherConfig(), swing_feedback=0.0, step_hurry=0.0)
+    n_plain = _noisy_falls(plain, 0.03, seeds)
+    n_default = _noisy_falls(TeacherConfig(), 0.03, seeds)
+    assert n_default <= 1 and n_plain >= 3, (n_default, n_plain)
+
+
+def test_swing_feedback_tightens_swing_foot_tracking(env):
+    """Clean stepping in place: the measured swing foot stays closer to its planned path with feedback on."""
+    def tracking_error(cfg):
+        env.reset(seed=0)
+        teacher = Teacher(env.model, cfg)
+        teacher.reset(env.data)
+        errs = []
+        for _ in range(100):
+            targets, info = teacher.act(env.data, (0.3, 0.0, 0.0))
+            swing = 1 - info["stance"]
+            errs.append(np.linalg.norm(env.data.site_xpos[teacher.idx.foot_sites[swing]] - info["swing_target"]))
+            env.step(targets)
+        return float(np.mean(errs[25:]))
+
+    on, off = tracking_error(TeacherConfig()), tracking_error(dataclasses.replace(TeacherConfig(), swing_feedback=0.0))
+    assert on < 0.8 * off, (on, off)
+
+
+def test_step_hurry_shortens_a_step_whose_foothold_is_clipped(env):
+    """A sideways command beyond the step range clips the lateral foothold: with step_hurry the steps are shorter."""
+    def switches(cfg):
+        env.reset(seed=0)
+        teacher = Teacher(env.model, cfg)
+        teacher.reset(env.data)
+        for _ in range(60):
+            targets, info = teacher.act(env.data, (0.0, 0.6, 0.0))
+            env.step(targets)
+        return teacher.steps_taken
+
+    assert switches(TeacherConfig()) > switches(dataclasses.replace(TeacherConfig(), step_hurry=0.0))
