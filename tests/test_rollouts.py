@@ -443,8 +443,10 @@ def test_bad_noise_and_warmup_flags_are_one_clear_line(tmp_path, flag, value):
     assert not (tmp_path / "datasets").exists()
 
 
-@pytest.mark.parametrize("field, value", [("action_noise_levels", (-0.1,)), ("action_noise_levels", ()),
-                                          ("action_noise_tau", 0.0), ("warmup_levels", (0.0, 99.0))])
-def test_bad_noise_config_names_the_field(field, value):
-    with pytest.raises(ConfigError, match=f"RolloutConfig.{field.replace('_levels', '') if 'warmup' in field else field}"):
+@pytest.mark.parametrize("field, value, named", [("action_noise_levels", (-0.1,), "action_noise_levels"),
+                                                 ("action_noise_levels", (), "action_noise_levels"),
+                                                 ("action_noise_tau", 0.0, "action_noise_tau"),
+                                                 ("warmup_levels", (0.0, 99.0), "warmup")])
+def test_bad_noise_config_names_the_field(field, value, named):
+    with pytest.raises(ConfigError, match=f"RolloutConfig.{named}"):
         _tiny("teacher", **{field: value})
