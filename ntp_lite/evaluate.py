@@ -217,7 +217,8 @@ class StudentFactory:
 
 
 def add_cli_arguments(parser) -> None:
-    parser.add_argument("--policy", required=True, help="'teacher' or a student checkpoint path")
+    parser.add_argument("--policy", required=True,
+                        help="'teacher', 'pretrained' (the shipped default student) or a student checkpoint path")
     parser.add_argument("--episodes", type=int, default=None, help="episodes (default: preset, 245)")
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
 
@@ -226,13 +227,23 @@ def run_cli(args) -> dict:
     cfg = for_preset(EvalConfig, args.preset)
     if args.episodes is not None:
         cfg = dataclasses.replace(cfg, episodes=args.episodes)
-    factory = teacher_factory if args.policy == "teacher" else StudentFactory(args.policy)
-    if args.policy != "teacher" and not Path(args.policy).exists():
-        raise SystemExit(f"evaluate: --policy {args.policy!r} is neither 'teacher' nor an existing checkpoint")
+    if args.policy == "teacher":
+        factory, tag = teacher_factory, "teacher"
+    else:
+        from ntp_lite.policy import load_checkpoint, pretrained_path
+
+        if args.policy == "pretrained":
+            ckpt, tag = pretrained_path(), "student-pretrained"
+        else:
+            ckpt = Path(args.policy)
+            if not ckpt.exists():
+                raise ConfigError(f"--policy: {args.policy!r} is neither 'teacher', 'pretrained' nor an existing "
+                                  "checkpoint")
+            tag = f"student-{ckpt.parent.name if ckpt.is_file() else ckpt.name}"
+        load_checkpoint(ckpt)  # a missing or corrupt file fails here, naming it, before any worker starts
+        factory = StudentFactory(ckpt)
     res = evaluate(factory, cfg, seed=args.seed, jobs=args.jobs)
     out = Path(args.out) / "eval"
     out.mkdir(parents=True, exist_ok=True)
-    ckpt = Path(args.policy)
-    tag = "teacher" if args.policy == "teacher" else f"student-{ckpt.parent.name if ckpt.is_file() else ckpt.name}"
     np.savez(out / f"{tag}-seed{args.seed}.npz", commands=res.commands, errors=res.errors, fell=res.fell)
     return {**res.summary(cfg.bootstrap, args.seed), "policy": args.policy}

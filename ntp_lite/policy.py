@@ -41,6 +41,9 @@ from ntp_lite.model import KVCache, ModelConfig, ModelError, NTPTransformer
 from ntp_lite.tokens import Normalizer
 
 CHECKPOINT_FORMAT = "ntp_lite.checkpoint/1"
+#: the shipped default student: weights (with their config and normalisation inside) and what made and measured them
+PRETRAINED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "student_default.safetensors"
+PRETRAINED_RECORD = PRETRAINED_WEIGHTS.with_suffix(".json")
 CHECKPOINT_META_KEY = "ntp_lite"  # the one safetensors metadata entry: JSON with config, stats, step, hash
 
 
@@ -120,6 +123,12 @@ class StudentPolicy:
     def from_checkpoint(cls, path: str | Path, device="cpu", stride: int = 1, cache: bool = True) -> StudentPolicy:
         model, normalizer, _ = load_checkpoint(path, device)
         return cls(model, normalizer, device=device, stride=stride, cache=cache)
+
+    @classmethod
+    def pretrained(cls, device="cpu", stride: int = 1, cache: bool = True) -> StudentPolicy:
+        """The default student shipped inside the package (``data_cards/model_card.md``, "Shipped weights")."""
+        return cls.from_checkpoint(pretrained_path(), device=device, stride=stride, cache=cache)
+
 
     # --- episode bookkeeping ----------------------------------------------------------------------------------
     @torch.inference_mode()
@@ -251,3 +260,64 @@ class StudentPolicy:
         pred, _ = self.model(torch.cat([obs, o_hat], 1), torch.cat([prev_action, prev_action[:, -1:]], 1),
                              torch.cat([prev_has, ones], 1), torch.cat([valid, ones], 1))
         return pred[:, -2, m:]  # output of the appended observation token
+
+
+# --- the shipped default student ---------------------------------------------------------------------------------
+SHIP_LIMIT_BYTES = 10 * 2**20
+
+
+def pretrained_path() -> Path:
+    """Path of the shipped default student's weights; a clear error when they are missing."""
+    if not PRETRAINED_WEIGHTS.is_file():
+        raise CheckpointError(f"{PRETRAINED_WEIGHTS}: the shipped default student is missing; regenerate it with "
+                              "`python -m ntp_lite ship --checkpoint runs/default/train-*/model.safetensors` "
+                              "after `make reproduce` (README)")
+    return PRETRAINED_WEIGHTS
+
+
+def ship(checkpoint: str | Path, evaluation: str | Path | None = None) -> dict:
+    """Copy a trained ``model.safetensors`` into the package as the default student, with a JSON record of the
+    recipe (model and training config, data) and, from ``evaluation`` (the last JSON line of
+    ``python -m ntp_lite evaluate``), its measured protocol numbers. Refuses a file that does not load or is over
+    10 MB; nothing already shipped is touched until the new files are complete."""
+    from ntp_lite.config import atomic_write_bytes, atomic_write_text
+
+    src = Path(checkpoint)
+    if src.is_dir():
+        src = src / "model.safetensors"
+    load_checkpoint(src)  # raises CheckpointError naming the file and field
+    blob = src.read_bytes()
+    if len(blob) > SHIP_LIMIT_BYTES:
+        raise CheckpointError(f"{src}: {len(blob) / 2**20:.1f} MB; the shipped student must stay under 10 MB")
+    _, meta = read_safetensors(src)
+    measured = None
+    if evaluation is not None:
+        try:
+            lines = Path(evaluation).read_text().strip().splitlines()
+            measured = json.loads(lines[-1])
+        except (OSError, IndexError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{evaluation}: not the JSON output of `ntp_lite evaluate` ({e})") from None
+        for key in ("tracking_error_mean", "tracking_error_ci95", "falls", "episodes"):
+            if key not in measured:
+                raise CheckpointError(f"{evaluation}: field {key!r} is missing (not `ntp_lite evaluate` output?)")
+    import hashlib
+
+    record = {"format": CHECKPOINT_FORMAT, "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob),
+              "config_hash": meta.get("config_hash"), "step": meta.get("step"),
+              "model_config": meta["model_config"], "train_config": meta.get("train_config"),
+              "data": meta.get("data"), "measured": measured}
+    PRETRAINED_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(PRETRAINED_WEIGHTS, blob)
+    atomic_write_text(PRETRAINED_RECORD, json.dumps(record, indent=1, sort_keys=True) + "\n")
+    return {"weights": str(PRETRAINED_WEIGHTS), "record": str(PRETRAINED_RECORD), "bytes": len(blob),
+            "config_hash": record["config_hash"], "measured": measured}
+
+
+def add_cli_arguments(parser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="model.safetensors (or its train-* folder) to ship")
+    parser.add_argument("--evaluation", default=None,
+                        help="file holding the JSON line of `ntp_lite evaluate --policy CKPT` for the record")
+
+
+def run_cli(args) -> dict:
+    return ship(args.checkpoint, args.evaluation)

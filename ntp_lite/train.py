@@ -213,6 +213,16 @@ def split_episodes(datasets, cfg: TrainConfig) -> tuple[list, list, str]:
     return train, [episodes[i] for i in val], source
 
 
+def data_summary(datasets) -> list[dict]:
+    """What a checkpoint was trained on, portable (folder names, not paths): stored in its metadata as ``data``."""
+    out = []
+    for ds in datasets:
+        ntp = (getattr(ds, "info", None) or {}).get("ntp", {})
+        out.append({"dataset": Path(ds.root).name, "episodes": len(ds), "frames": ds.num_frames,
+                    "generator_config_hash": ntp.get("config_hash"), "seed": ntp.get("seed")})
+    return out
+
+
 def _data_id(datasets) -> list:
     return [{"root": str(Path(ds.root).resolve()), "episodes": len(ds), "frames": ds.num_frames} for ds in datasets]
 
@@ -372,7 +382,8 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
         torch.use_deterministic_algorithms(True)
     try:
         return _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device, rank, world, run_hash,
-                           resume, stop_after, progress, len(train_eps), len(val_eps), val_source)
+                           resume, stop_after, progress, len(train_eps), len(val_eps), val_source,
+                           data_summary(datasets))
     finally:
         torch.set_num_threads(prev_threads)
         torch.use_deterministic_algorithms(prev_det)
@@ -414,7 +425,7 @@ def train_step(model: NTPTransformer, opt: torch.optim.Optimizer, batch: Batch, 
 
 
 def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device, rank, world, run_hash, resume,
-                stop_after, progress, n_train_eps, n_val_eps, val_source) -> TrainResult:
+                stop_after, progress, n_train_eps, n_val_eps, val_source, data) -> TrainResult:
     from tqdm.auto import tqdm
 
     torch.manual_seed(cfg.seed)
@@ -468,7 +479,7 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
                          "samples_per_second": f"{samples / max(train_time, 1e-9):.1f}",
                          "elapsed_s": f"{time.perf_counter() - t_run:.2f}"})
         if rank == 0 and (done % cfg.ckpt_interval == 0 or is_last):
-            save_checkpoint(workdir, model, opt, normalizer, cfg, done, run_hash)
+            save_checkpoint(workdir, model, opt, normalizer, cfg, done, run_hash, extra={"data": data})
             _write_log(log_path, rows)
     bar.close()
     done = end

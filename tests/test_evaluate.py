@@ -106,7 +106,7 @@ def test_cli_evaluate_teacher(tmp_path, capsys):
 
 
 def test_cli_evaluate_rejects_a_missing_checkpoint(tmp_path):
-    with pytest.raises(SystemExit, match="nope.safetensors"):
+    with pytest.raises(ConfigError, match="--policy.*nope.safetensors"):
         cli.main(["evaluate", "--preset", "tiny", "--policy", str(tmp_path / "nope.safetensors"),
                   "--out", str(tmp_path)])
     assert not (tmp_path / "eval").exists()

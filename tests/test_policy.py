@@ -131,3 +131,61 @@ def test_policy_snapshots_the_weights_at_reset(normalizer):
     reference.reset(1)
     for a, o in zip(after, stream, strict=True):
         np.testing.assert_allclose(a, reference.act(o), atol=1e-5, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the shipped default student
+@pytest.fixture()
+def shipped_here(tmp_path, monkeypatch):
+    """Point the package's shipped-weights location at a temporary folder."""
+    import ntp_lite.policy as pol
+
+    monkeypatch.setattr(pol, "PRETRAINED_WEIGHTS", tmp_path / "weights" / "student_default.safetensors")
+    monkeypatch.setattr(pol, "PRETRAINED_RECORD", tmp_path / "weights" / "student_default.json")
+    return pol
+
+
+def test_ship_then_pretrained_loads_the_same_policy(tmp_path, normalizer, shipped_here):
+    import json
+
+    model, cfg = _model(), TrainConfig.tiny()
+    ckpt = save_checkpoint(tmp_path, model, torch.optim.AdamW(model.parameters()), normalizer, cfg, 7,
+                           config_hash(cfg), extra={"data": [{"dataset": "teacher-x", "episodes": 2}]})
+    ev = tmp_path / "eval.txt"
+    ev.write_text('progress line\n{"tracking_error_mean": 0.3, "tracking_error_ci95": [0.2, 0.4], "falls": 0, '
+                  '"episodes": 4}\n')
+    out = shipped_here.ship(ckpt, ev)
+    record = json.loads(shipped_here.PRETRAINED_RECORD.read_text())
+    assert record["step"] == 7 and record["data"] == [{"dataset": "teacher-x", "episodes": 2}]
+    assert record["measured"]["tracking_error_mean"] == 0.3 and out["bytes"] == record["bytes"]
+    shipped, direct = StudentPolicy.pretrained(), StudentPolicy(model, normalizer)
+    shipped.reset(1)
+    direct.reset(1)
+    for obs in _obs_stream(5, 1):
+        np.testing.assert_array_equal(shipped.act(obs), direct.act(obs))
+
+
+def test_pretrained_missing_or_corrupt_is_a_clear_error(tmp_path, normalizer, shipped_here):
+    with pytest.raises(CheckpointError, match="student_default.safetensors.*missing.*ntp_lite ship"):
+        StudentPolicy.pretrained()
+    shipped_here.PRETRAINED_WEIGHTS.parent.mkdir(parents=True)
+    shipped_here.PRETRAINED_WEIGHTS.write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointError, match="student_default.safetensors: not a readable"):
+        StudentPolicy.pretrained()
+
+
+def test_ship_refuses_bad_input_and_keeps_what_was_shipped(tmp_path, normalizer, shipped_here):
+    model, cfg = _model(), TrainConfig.tiny()
+    good = save_checkpoint(tmp_path, model, torch.optim.AdamW(model.parameters()), normalizer, cfg, 1,
+                           config_hash(cfg))
+    shipped_here.ship(good)
+    before = shipped_here.PRETRAINED_WEIGHTS.read_bytes()
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x00" * 64)
+    with pytest.raises(CheckpointError, match="bad.safetensors"):
+        shipped_here.ship(bad)
+    ev = tmp_path / "eval.txt"
+    ev.write_text('{"falls": 0}\n')
+    with pytest.raises(CheckpointError, match="eval.txt.*tracking_error_mean"):
+        shipped_here.ship(good, ev)
+    assert shipped_here.PRETRAINED_WEIGHTS.read_bytes() == before

@@ -1,0 +1,66 @@
+"""How much joint-level error the teacher survives: falls under OU noise on its targets, per teacher setting.
+
+Each episode is an ordinary teacher rollout of the default preset (``ntp_lite.rollouts.run_episode``, random
+command, 10 s) with one noise level σ on every executed target and one warm-up, so the numbers are the ones
+``python -m ntp_lite rollout --action-noise σ --warmup W`` would report, for any ``TeacherConfig`` override.
+Used for the README's table "The teacher's basin" (each row is one invocation of this script).
+
+    .venv/bin/python bench/teacher_basin.py --sigma 0.03 --episodes 60 [--warmup 1.0] [--set swing_feedback=0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from multiprocessing import Pool
+
+import numpy as np
+
+from ntp_lite.rollouts import RolloutConfig, run_episode
+from ntp_lite.sim import DigitEnv
+
+
+def _episode(args):
+    cfg, seed = args
+    env = DigitEnv(cfg.env)
+    try:
+        res, _ = run_episode(env, cfg, seed)
+    finally:
+        env.close()
+    return bool(res.fell), res.fall_time, res.episode.meta.get("velocity_error")
+
+
+def basin(sigma: float, episodes: int, warmup: float = 1.0, seed: int = 0, jobs: int = 2, **teacher) -> dict:
+    base = RolloutConfig.default()
+    cfg = dataclasses.replace(base, teacher=dataclasses.replace(base.teacher, **teacher), warmup=warmup,
+                              warmup_levels=(), action_noise_levels=(sigma,))
+    with Pool(jobs) as pool:
+        rows = pool.map(_episode, [(cfg, seed + i) for i in range(episodes)])
+    fell = np.array([r[0] for r in rows])
+    survival = [r[1] if r[0] else cfg.env.episode_seconds for r in rows]
+    err = [r[2] for r in rows if not r[0] and r[2] is not None]
+    return {"sigma": sigma, "warmup": warmup, "teacher": teacher, "episodes": episodes, "falls": int(fell.sum()),
+            "fall_rate": float(fell.mean()), "mean_survival_s": float(np.mean(survival)),
+            "velocity_error_kept": float(np.mean(err)) if err else None}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sigma", type=float, required=True, help="OU noise std on all 20 targets [rad]")
+    p.add_argument("--episodes", type=int, default=60)
+    p.add_argument("--warmup", type=float, default=1.0, help="zero-command warm-up [s]; 0 = walk from t = 0")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="TeacherConfig override, e.g. swing_feedback=0 (repeatable)")
+    a = p.parse_args()
+    over = {}
+    for item in a.set:
+        k, _, v = item.partition("=")
+        over[k] = json.loads(v)
+    print(json.dumps(basin(a.sigma, a.episodes, a.warmup, a.seed, a.jobs, **over)))
+
+
+if __name__ == "__main__":
+    main()
