@@ -75,6 +75,9 @@ class TrainConfig:
     device: str = "auto"  # "auto" = CUDA when present, else CPU
     threads: int = 0  # torch CPU threads per process; 0 = min(2, cores), one each under torchrun. Tiny models
     #                   run fastest on one thread (more only adds synchronisation, badly so on a busy machine)
+    # std (normalised units) of Gaussian noise on the previous-action inputs ā_t during training (0 = off): the
+    # student then cannot just copy its last action, and sees contexts like the imperfect ones it makes itself
+    action_input_noise: float = 0.0
     log_interval: int = 50
     eval_interval: int = 500
     ckpt_interval: int = 500
@@ -90,6 +93,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"TrainConfig.{name}: expected an int >= 0, got {v!r}")
+        if not (isinstance(self.action_input_noise, (int, float)) and 0 <= self.action_input_noise <= 5):
+            raise ConfigError(f"TrainConfig.action_input_noise: expected [0, 5], got {self.action_input_noise!r}")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ConfigError(f"TrainConfig.lr: expected > 0, got {self.lr!r}")
         for name, lo, hi in (("min_lr_ratio", 0.0, 1.0), ("val_fraction", 0.0, 0.9),
@@ -463,6 +468,10 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
         w = win_ft if stage == "finetune" else win
         idx = np.random.default_rng([cfg.seed, step]).integers(0, len(w), cfg.batch_size)
         b = w.batch(idx[rank::world], predict_actions=stage != "pretrain").to(device)
+        if cfg.action_input_noise > 0:  # corrupt the previous-action context only; targets stay clean
+            g = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, step, 3]).integers(2**62)))
+            noise = torch.randn(b.prev_action.shape, generator=g).to(device) * cfg.action_input_noise
+            b.prev_action = torch.where(b.prev_has[..., None], b.prev_action + noise, b.prev_action)
         torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)  # dropout stream: a function of the step
         last_loss = float(train_step(model, opt, b, cfg, world))
         train_time += time.perf_counter() - t0
@@ -557,6 +566,8 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--alignment", default=None, help="aligned | nonaligned")
     parser.add_argument("--loss", default=None, help="state_action | action_only")
     parser.add_argument("--staged", action="store_true", help="pre-train on observations, then fine-tune")
+    parser.add_argument("--action-input-noise", type=float, default=None, metavar="STD",
+                        help="Gaussian noise (normalised units) on the previous-action inputs while training")
 
 
 def config_from_args(args) -> TrainConfig:
@@ -569,7 +580,8 @@ def config_from_args(args) -> TrainConfig:
                                        ("alignment", args.alignment), ("loss", args.loss)) if v is not None}
     mcfg = mcfg.replace(**model_changes)
     changes = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
-                                 ("device", args.device)) if v is not None}
+                                 ("device", args.device), ("action_input_noise", args.action_input_noise))
+               if v is not None}
     if args.staged:
         changes["staged"] = True
     if "steps" in changes:  # keep evaluation and checkpoints inside a shortened run

@@ -90,6 +90,22 @@ def test_same_seed_same_bytes_other_seed_other_weights(tmp_path, data):
     assert again.reused and again.checkpoint == a.checkpoint
 
 
+def test_action_input_noise_changes_training_reproducibly_and_is_recorded(tmp_path, data):
+    cfg = TrainConfig.tiny().replace(steps=12, action_input_noise=0.5)
+    a = train(cfg, [data], tmp_path / "a", progress=False)
+    b = train(cfg, [data], tmp_path / "b", progress=False)
+    clean = train(cfg.replace(action_input_noise=0.0), [data], tmp_path / "c", progress=False)
+    assert Path(a.checkpoint).read_bytes() == Path(b.checkpoint).read_bytes()
+    assert Path(a.checkpoint).read_bytes() != Path(clean.checkpoint).read_bytes()
+    _, _, meta = load_checkpoint(a.checkpoint)
+    assert meta["train_config"]["action_input_noise"] == 0.5
+    ds = open_dataset(data)
+    assert meta["data"] == [{"dataset": "toy", "episodes": 9, "frames": 540,
+                             "generator_config_hash": ds.info["ntp"]["config_hash"], "seed": ds.info["ntp"].get("seed")}]
+    with pytest.raises(ConfigError, match="TrainConfig.action_input_noise"):
+        cfg.replace(action_input_noise=-1.0)
+
+
 def test_staged_training_pretrains_on_observations_then_fine_tunes(tmp_path, data):
     cfg = TrainConfig.tiny().replace(steps=20, staged=True, pretrain_fraction=0.5, log_interval=5)
     assert stage_bounds(cfg) == [("pretrain", 0, 10), ("finetune", 10, 20)]
