@@ -72,6 +72,7 @@ class TeacherConfig:
     # step-time adaptation: while the planned foothold is clipped (beyond max_step_x or step_y_range, or crossing)
     # the gait clock runs (1 + step_hurry) times faster, so the foot lands before the state drifts further
     step_hurry: float = 0.6
+    hurry_after_steps: int = 4  # not in the first steps from rest: their footholds clip while the gait starts
 
     def __post_init__(self):
         for name in ("step_period", "step_width", "torso_height", "alip_height", "swing_land", "ik_damping",
@@ -82,6 +83,8 @@ class TeacherConfig:
             raise ConfigError(f"TeacherConfig.swing_apex: {self.swing_apex!r}; expected [0, 0.15] m")
         if self.alip_height >= self.torso_height + 0.05:
             raise ConfigError(f"TeacherConfig.alip_height: {self.alip_height!r} must be below torso_height")
+        if not (isinstance(self.hurry_after_steps, int) and self.hurry_after_steps >= 0):
+            raise ConfigError(f"TeacherConfig.hurry_after_steps: {self.hurry_after_steps!r}; expected an int >= 0")
         if not (0.0 <= self.step_hurry <= 3.0):
             raise ConfigError(f"TeacherConfig.step_hurry: {self.step_hurry!r}; expected [0, 3]")
         if not (0.0 <= self.swing_feedback <= 3.0):
@@ -205,7 +208,8 @@ class Teacher:
         lo, hi = cfg.step_y_range
         uy_side = -sigma * uy  # > 0: on the swing foot's own side
         excess = max(uy_side - hi, lo - uy_side, abs(ux) - cfg.max_step_x, 0.0)
-        self.phase = s + 0.02 / T * (1.0 + (cfg.step_hurry if excess > 0 else 0.0))  # the clock for the next tick
+        hurry = cfg.step_hurry if excess > 0 and self.steps_taken >= cfg.hurry_after_steps else 0.0
+        self.phase = s + 0.02 / T * (1.0 + hurry)  # the clock for the next tick
         ux = float(np.clip(ux, -cfg.max_step_x, cfg.max_step_x))
         lo, hi = cfg.step_y_range
         uy = -sigma * float(np.clip(abs(uy), lo, hi)) if np.sign(uy) == -sigma else -sigma * lo

@@ -282,4 +282,5 @@ def test_step_hurry_shortens_a_step_whose_foothold_is_clipped(env):
             env.step(targets)
         return teacher.steps_taken
 
-    assert switches(TeacherConfig()) > switches(dataclasses.replace(TeacherConfig(), step_hurry=0.0))
+    from_start = dataclasses.replace(TeacherConfig(), hurry_after_steps=0)
+    assert switches(from_start) > switches(dataclasses.replace(from_start, step_hurry=0.0))

@@ -100,8 +100,8 @@ def test_action_input_noise_changes_training_reproducibly_and_is_recorded(tmp_pa
     _, _, meta = load_checkpoint(a.checkpoint)
     assert meta["train_config"]["action_input_noise"] == 0.5
     ds = open_dataset(data)
-    assert meta["data"] == [{"dataset": "toy", "episodes": 9, "frames": 540,
-                             "generator_config_hash": ds.info["ntp"]["config_hash"], "seed": ds.info["ntp"].get("seed")}]
+    assert meta["data"] == [{"dataset": "toy", "episodes": 9, "frames": 540, "seed": ds.info["ntp"].get("seed"),
+                             "generator_config_hash": ds.info["ntp"]["config_hash"]}]
     with pytest.raises(ConfigError, match="TrainConfig.action_input_noise"):
         cfg.replace(action_input_noise=-1.0)
 
