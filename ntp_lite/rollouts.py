@@ -7,9 +7,12 @@ Two sources (teacher.md §5, §9; the paper's §Dataset):
   (``action`` = 0, ``has_action`` = false), with per-episode randomized walking height ("leg length"), step
   clearance and floor bounciness, and a wider command range that includes backward walking.
 
-Each 10 s episode starts at the ``stand`` keyframe, steps in place for a 1 s zero-command warm-up, then follows
-one command drawn from a clipped normal (optionally changed mid-episode). Falls end the episode; fallen episodes
-are counted in the metrics and dropped from the dataset (``ntp_lite.dataset.generate``).
+Each 10 s episode starts at the ``stand`` keyframe, steps in place for a zero-command warm-up (per episode 0 or
+1 s in the default preset: half the episodes start walking at t = 0), then follows one command drawn from a
+clipped normal (optionally changed mid-episode). Recovery data: in a share of the teacher episodes the servos get
+the teacher's target plus Ornstein-Uhlenbeck noise (``ou_noise``), while the dataset records the clean target.
+Falls end the episode; fallen episodes are counted in the metrics and dropped from the dataset
+(``ntp_lite.dataset.generate``).
 """
 
 from __future__ import annotations
