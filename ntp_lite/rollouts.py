@@ -155,7 +155,8 @@ class RolloutConfig:
 
     @classmethod
     def default(cls) -> RolloutConfig:
-        return cls(action_noise_levels=cls.NOISE_MIX, warmup_levels=cls.WARMUP_MIX)
+        # 600 teacher episodes: ~8 % fall under the noise mix and are dropped (README, "Student")
+        return cls(episodes=600, action_noise_levels=cls.NOISE_MIX, warmup_levels=cls.WARMUP_MIX)
 
     @classmethod
     def tiny(cls) -> RolloutConfig:
