@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -145,9 +146,11 @@ def test_paper_sizes_grow_and_default_is_medium():
     assert rows["small"]["params"] < rows["medium"]["params"] < rows["large"]["params"]
     assert 0.9e6 < rows["small"]["params"] < 1.2e6  # paper: 1M
     assert 1.6e6 < rows["medium"]["params"] < 2.2e6  # paper: 2M
-    assert parameter_count(ModelConfig.default()) == rows["medium"]["params"]
-    d = ModelConfig.default()
-    assert (d.d_model, d.n_layer, d.n_head, d.context) == (192, 4, 4, 16)
+    assert parameter_count(ModelConfig.paper()) == rows["medium"]["params"]
+    d, p = ModelConfig.default(), ModelConfig.paper()
+    assert (p.d_model, p.n_layer, p.n_head, p.context) == (192, 4, 4, 16)  # the paper's model
+    assert (d.d_model, d.n_layer, d.n_head, d.context) == (192, 4, 4, 32)  # the kit's default: context 32
+    assert parameter_count(d) == rows["medium"]["params"] + 16 * d.d_model  # 16 more learned positions
 
 
 def _front_matter(path: Path) -> dict:
@@ -216,3 +219,27 @@ def test_batchnorm_affine_is_the_eval_transform_and_embed_accepts_it():
         all_real_ref, _ = model.embed(obs, act, torch.ones_like(has), valid)
     torch.testing.assert_close(x, ref, atol=1e-6, rtol=1e-6)
     assert torch.equal(all_real, all_real_ref)
+
+
+def test_model_card_shipped_block_matches_the_shipped_weights():
+    import json
+
+    from ntp_lite.policy import PRETRAINED_RECORD, PRETRAINED_WEIGHTS, StudentPolicy, load_checkpoint
+
+    shipped = _front_matter(CARD)["shipped"]
+    assert PRETRAINED_WEIGHTS.stat().st_size < 10 * 2**20
+    _, _, meta = load_checkpoint(PRETRAINED_WEIGHTS)
+    record = json.loads(PRETRAINED_RECORD.read_text())
+    assert shipped["checkpoint_config_hash"] == meta["config_hash"] == record["config_hash"]
+    for k, v in shipped["model"].items():
+        assert meta["model_config"][k] == v, k
+    for k, v in shipped["train"].items():
+        assert meta["train_config"][k] == v, k
+    assert shipped["data_episodes"] == sum(d["episodes"] for d in meta["data"])
+    m = record["measured"]
+    assert shipped["measured"]["episodes"] == m["episodes"] and shipped["measured"]["falls"] == m["falls"]
+    assert shipped["measured"]["tracking_error_mean"] == pytest.approx(m["tracking_error_mean"], abs=5e-4)
+    assert shipped["measured"]["tracking_error_ci95"] == pytest.approx(m["tracking_error_ci95"], abs=5e-4)
+    policy = StudentPolicy.pretrained()
+    policy.reset(1)
+    assert policy.act(np.zeros((1, 49), np.float32)).shape == (1, 20)
