@@ -16,7 +16,7 @@ notes). Per 50 Hz tick:
 6. feed-forward torques folded into the targets as q* = q_IK + τ/kp (§3.10); counter-swinging arms (§3.11).
 
 Steps 1 and 4's feedback terms are what let the teacher survive joint-level errors (noise on its targets): with
-both off it falls in 42 / 60 episodes at OU σ 0.03 rad, with both on in 10 / 60 (README, "The teacher's basin").
+both off it falls in 42 / 60 episodes at OU σ 0.03 rad and 60 / 60 at σ 0.05; with both on in 13 / 60 and 40 / 60 (README, "The teacher's basin").
 
 The teacher reads privileged simulator state (a teacher may); the student only ever sees the 49-d observation.
 ``act`` makes no random draws: given the model, the config and the state it is deterministic.
@@ -67,7 +67,7 @@ class TeacherConfig:
     slew_yaw: float = 10.0  # [rad/s²]
     # task-space feedback on the swing foot: the IK target is the planned point plus swing_feedback × (last tick's
     # target − the foot's measured position), so servo lag and joint errors are corrected within the step
-    # (README, "The teacher's basin": σ 0.03 rad noise 24 / 30 falls without, 7 / 30 with 1.0)
+    # (README, "The teacher's basin": OU σ 0.03 rad, 42 / 60 falls without, 12 / 60 with 1.0)
     swing_feedback: float = 1.0
     # step-time adaptation: while the planned foothold is clipped (beyond max_step_x or step_y_range, or crossing)
     # the gait clock runs (1 + step_hurry) times faster, so the foot lands before the state drifts further
