@@ -16,7 +16,8 @@ notes). Per 50 Hz tick:
 6. feed-forward torques folded into the targets as q* = q_IK + τ/kp (§3.10); counter-swinging arms (§3.11).
 
 Steps 1 and 4's feedback terms are what let the teacher survive joint-level errors (noise on its targets): with
-both off it falls in 42 / 60 episodes at OU σ 0.03 rad and 60 / 60 at σ 0.05; with both on in 13 / 60 and 40 / 60 (README, "The teacher's basin").
+both off it falls in 42 / 60 episodes at OU σ 0.03 rad and 60 / 60 at σ 0.05; with both on in 13 / 60 and
+40 / 60 (README, "The teacher's basin").
 
 The teacher reads privileged simulator state (a teacher may); the student only ever sees the 49-d observation.
 ``act`` makes no random draws: given the model, the config and the state it is deterministic.
