@@ -270,8 +270,8 @@ def pretrained_path() -> Path:
     """Path of the shipped default student's weights; a clear error when they are missing."""
     if not PRETRAINED_WEIGHTS.is_file():
         raise CheckpointError(f"{PRETRAINED_WEIGHTS}: the shipped default student is missing; regenerate it with "
-                              "`python -m ntp_lite ship --checkpoint runs/default/train-*/model.safetensors` "
-                              "after `make reproduce` (README)")
+                              "the `regenerate` command in data_cards/model_card.md (train, then "
+                              "`python -m ntp_lite ship --checkpoint CKPT`)")
     return PRETRAINED_WEIGHTS
 
 
@@ -285,11 +285,10 @@ def ship(checkpoint: str | Path, evaluation: str | Path | None = None) -> dict:
     src = Path(checkpoint)
     if src.is_dir():
         src = src / "model.safetensors"
-    load_checkpoint(src)  # raises CheckpointError naming the file and field
+    _, _, meta = load_checkpoint(src)  # raises CheckpointError naming the file and field
     blob = src.read_bytes()
     if len(blob) > SHIP_LIMIT_BYTES:
         raise CheckpointError(f"{src}: {len(blob) / 2**20:.1f} MB; the shipped student must stay under 10 MB")
-    _, meta = read_safetensors(src)
     measured = None
     if evaluation is not None:
         try:

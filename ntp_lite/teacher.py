@@ -1,7 +1,7 @@
 """A training-free walking teacher: ALIP one-step foot placement emitting 20 joint position targets at 50 Hz.
 
-Design: ``data_cards/teacher_rollouts.md`` and the README (section numbers below follow the kit's teacher design
-notes). Per 50 Hz tick:
+Documented in ``data_cards/teacher_rollouts.md`` and the README ("The teacher's basin"); the § numbers only label
+the steps. Per 50 Hz tick:
 
 1. gait clock (§3.1): nominal step period T, stance switch at s >= 1 or on swing-foot touchdown after s > 0.5; the
    clock runs faster while the planned foothold is clipped (step-time adaptation, ``step_hurry``);
@@ -212,7 +212,6 @@ class Teacher:
         hurry = cfg.step_hurry if excess > 0 and self.steps_taken >= cfg.hurry_after_steps else 0.0
         self.phase = s + 0.02 / T * (1.0 + hurry)  # the clock for the next tick
         ux = float(np.clip(ux, -cfg.max_step_x, cfg.max_step_x))
-        lo, hi = cfg.step_y_range
         uy = -sigma * float(np.clip(abs(uy), lo, hi)) if np.sign(uy) == -sigma else -sigma * lo
 
         # --- 3.6 swing trajectory ----------------------------------------------------------------------------------
