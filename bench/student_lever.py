@@ -4,8 +4,11 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
 
 * ``teacher``: ``TeacherConfig`` overrides for the data, e.g. ``{"swing_feedback": 0, "step_hurry": 0}``;
 * ``episodes``, ``noise`` (per-episode σ levels [rad]), ``warmups`` (per-episode warm-ups [s]), ``seed``;
+* ``pushes`` (share of episodes with one 60 N push), ``perturbed_starts`` (share starting from a perturbed pose);
 * ``train``: ``TrainConfig`` overrides, e.g. ``{"steps": 8000, "action_input_noise": 0.3}``;
 * ``context``: the model's context K;
+* ``dagger``: ``{"rounds": N, "episodes": M}`` adds N DAgger rounds (``ntp_lite.dagger``, departs from the paper)
+  whose shadow teacher is the data's teacher;
 * ``eval_episodes``: protocol episodes (default 245), seed 0, the same paired commands as
   ``python -m ntp_lite evaluate --policy teacher``.
 
@@ -25,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ntp_lite.dagger import DaggerConfig
+from ntp_lite.dagger import run as dagger_run
 from ntp_lite.dataset import open_dataset
 from ntp_lite.evaluate import EvalConfig, StudentFactory, evaluate
 from ntp_lite.rollouts import RolloutConfig, rollout
@@ -38,12 +43,20 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
         base, teacher=dataclasses.replace(base.teacher, **spec.get("teacher", {})),
         episodes=spec.get("episodes", base.episodes),
         action_noise_levels=tuple(spec.get("noise", base.action_noise_levels)),
-        warmup_levels=tuple(spec.get("warmups", base.warmup_levels)))
+        warmup_levels=tuple(spec.get("warmups", base.warmup_levels)),
+        push_probability=spec.get("pushes", base.push_probability),
+        perturbed_start_fraction=spec.get("perturbed_starts", base.perturbed_start_fraction))
     data = rollout(cfg, out / "data", seed=spec.get("seed", 0), jobs=jobs, progress=False)
     tcfg = TrainConfig.default().replace(**spec.get("train", {}))
     if "context" in spec:
         tcfg = tcfg.replace(model=tcfg.model.replace(context=spec["context"]))
-    tr = train(tcfg, [open_dataset(out / "data")], out / "train", progress=False)
+    rounds = []
+    if "dagger" in spec:
+        dcfg = DaggerConfig(**spec["dagger"])
+        dcfg = dataclasses.replace(dcfg, rollout=dataclasses.replace(dcfg.rollout, teacher=cfg.teacher))
+        tr, rounds = dagger_run(tcfg, [open_dataset(out / "data")], out / "dagger", dcfg, jobs=jobs)
+    else:
+        tr = train(tcfg, [open_dataset(out / "data")], out / "train", progress=False)
     ecfg = dataclasses.replace(EvalConfig.default(), episodes=spec.get("eval_episodes", 245))
     res = evaluate(StudentFactory(tr.checkpoint), ecfg, seed=0, jobs=jobs)
     np.savez(out / "eval.npz", commands=res.commands, errors=res.errors, fell=res.fell, fall_time=res.fall_time)
@@ -52,6 +65,7 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
             "val_prediction_error": tr.val_prediction_error, "checkpoint": tr.checkpoint,
             **res.summary(ecfg.bootstrap, 0),
             "tracking_error_survivors": float(res.errors[alive].mean()) if alive.any() else None,
+            "dagger_rounds": rounds,
             "median_fall_time_s": float(np.nanmedian(res.fall_time)) if res.fell.any() else None,
             "wall_s": round(time.perf_counter() - t0, 1)}
 

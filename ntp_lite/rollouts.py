@@ -102,14 +102,21 @@ class RolloutConfig:
     # start states: per episode a zero-command warm-up is drawn from warmup_levels (0 = start walking from rest at
     # t = 0); empty = every episode uses ``warmup``
     warmup_levels: tuple[float, ...] = ()
+    # perturbed starts: in this share of the episodes every actuated joint starts at the ``stand`` keyframe plus
+    # N(0, start_perturbation²) [rad] (clipped to its range); the teacher has to catch the pose before walking
+    perturbed_start_fraction: float = 0.0
+    start_perturbation: float = 0.05
 
     def __post_init__(self):
         if self.source not in SOURCES:
             raise ConfigError(f"RolloutConfig.source: unknown source {self.source!r}; expected one of {SOURCES}")
         if self.episodes < 1:
             raise ConfigError(f"RolloutConfig.episodes: {self.episodes!r}; expected >= 1")
-        if not (0.0 <= self.push_probability <= 1.0):
-            raise ConfigError(f"RolloutConfig.push_probability: {self.push_probability!r}; expected [0, 1]")
+        for name in ("push_probability", "perturbed_start_fraction"):
+            if not (0.0 <= getattr(self, name) <= 1.0):
+                raise ConfigError(f"RolloutConfig.{name}: {getattr(self, name)!r}; expected [0, 1]")
+        if not (np.isfinite(self.start_perturbation) and 0 <= self.start_perturbation <= 0.5):
+            raise ConfigError(f"RolloutConfig.start_perturbation: {self.start_perturbation!r}; expected [0, 0.5] rad")
         for w in (self.warmup, *self.warmup_levels):
             if not (np.isfinite(w) and 0 <= w < self.env.episode_seconds):
                 raise ConfigError(f"RolloutConfig.warmup: {w!r} s; expected [0, {self.env.episode_seconds}) "
@@ -200,6 +207,9 @@ def _draw_episode(cfg: RolloutConfig, seed: int) -> dict:
     sigma = float(cfg.action_noise_levels[noise_rng.integers(len(cfg.action_noise_levels))])
     if sigma > 0:
         draws["action_noise"] = {"sigma": sigma, "tau": cfg.action_noise_tau, "seed": [int(seed), 1]}
+    start_rng = np.random.default_rng([seed, SOURCES.index(cfg.source), 2])  # its own stream, like the noise
+    if cfg.perturbed_start_fraction > 0 and start_rng.random() < cfg.perturbed_start_fraction:
+        draws["joint_offset"] = (cfg.start_perturbation * start_rng.standard_normal(ACTION_DIM)).tolist()
     if rng.random() < cfg.push_probability:
         ang = rng.uniform(-np.pi, np.pi)
         f = rng.uniform(*cfg.push_force)
@@ -234,8 +244,12 @@ def ou_noise(spec: dict | None, n: int, dt: float, dim: int = ACTION_DIM) -> np.
     return x
 
 
-def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: bool = False):
-    """Roll out one episode of ``cfg`` with the teacher on ``env``. Returns (EpisodeResult, frames or None)."""
+def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: bool = False, student=None):
+    """Roll out one episode of ``cfg`` with the teacher on ``env``. Returns (EpisodeResult, frames or None).
+
+    ``student``: a :class:`ntp_lite.policy.StudentPolicy` that drives the robot instead (DAgger, ``ntp_lite.dagger``):
+    the teacher then only labels the states the student visits, and its targets are still the recorded actions.
+    """
     draws = _draw_episode(cfg, seed)
     model = env.model
     floor = env.idx.floor_geom
@@ -245,8 +259,11 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     tcfg = dataclasses.replace(cfg.teacher, **draws.get("teacher", {}))
     teacher = Teacher(model, tcfg)
     schedule = draws["schedule"]
-    obs, info = env.reset(seed=int(seed % 2**31), options={"command": schedule[0][1:]})
+    obs, info = env.reset(seed=int(seed % 2**31),
+                          options={"command": schedule[0][1:], "joint_offset": draws.get("joint_offset")})
     teacher.reset(env.data)
+    if student is not None:
+        student.reset(1)
     n = cfg.env.max_steps
     obs_l, act_l, pos_l, vel_l, yaw_l, cmd_l, u_l, st_l, frames = [], [], [], [], [], [], [], [], []
     seg = 1
@@ -270,7 +287,8 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
         cmd_l.append(env.command.copy())
         u_l.append(tinfo["foothold"])
         st_l.append(tinfo["stance"])
-        obs, _, terminated, truncated, info = env.step(targets + noise[k])
+        executed = student.act(obs[None])[0] if student is not None else targets + noise[k]
+        obs, _, terminated, truncated, info = env.step(executed)
         # the recorded action is the teacher's clean target (clipped as the env clips), never the noisy one
         act_l.append(np.clip(targets, env.action_low, env.action_high))
         if record_frames:
@@ -284,8 +302,9 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     meta = {
         "origin": "teacher:alip" if complete else f"model_based:{'randomized' if cfg.randomize else 'default'}",
         "seed": int(seed), "command_schedule": schedule, "licence": "MIT", "fell": fell, "fall_time_s": fall_time,
-        "push": push, "action_noise": draws.get("action_noise"),
-        "randomization": {k: v for k, v in draws.items() if k not in ("schedule", "push", "action_noise")},
+        "push": push, "action_noise": draws.get("action_noise"), "joint_offset": draws.get("joint_offset"),
+        "randomization": {k: v for k, v in draws.items()
+                          if k not in ("schedule", "push", "action_noise", "joint_offset")},
         "generator_config_hash": config_hash(cfg, draws),
     }
     res = EpisodeResult(

@@ -8,6 +8,8 @@
 * action (20,) = absolute joint position targets [rad] in the same order and units as the joint positions inside
   the observation, held for 20 ms (20 physics steps). Targets are clipped to the joint ranges; the applied vector is
   returned as ``info["action"]`` so a logger records exactly what the servos saw.
+* start: ``reset(options={"joint_offset": (20,) rad})`` starts from the ``stand`` keyframe with those offsets added
+  to the actuated joints (clipped to their ranges): a perturbed pose.
 * command: ``reset(options={"command": (vx, vy, yaw_rate)})`` or ``env.set_command(...)`` mid-episode; the env owns
   a first-order low-pass (τ = 0.15 s) and observes the filtered command (teacher.md §5.3).
 * termination: base below 0.6 m, torso tilt beyond ``max_tilt`` (60°), or a diverged simulation (NaN, MuJoCo
@@ -137,6 +139,12 @@ class DigitEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         mujoco.mj_resetDataKeyframe(self.model, self.data, self.idx.key_stand)
+        if options.get("joint_offset") is not None:
+            off = np.asarray(options["joint_offset"], float).reshape(-1)
+            if off.shape != (ACTION_DIM,) or not np.all(np.isfinite(off)):
+                raise ValueError(f"joint_offset: expected {ACTION_DIM} finite numbers [rad], got {np.shape(off)}")
+            q = self.data.qpos[self.idx.act_qpos] + off
+            self.data.qpos[self.idx.act_qpos] = np.clip(q, self.action_low, self.action_high)
         mujoco.mj_forward(self.model, self.data)
         self.set_command(options.get("command", (0.0, 0.0, 0.0)))
         self.command = self.command_raw.copy() if options.get("command_settled", False) else np.zeros(3)

@@ -201,7 +201,10 @@ def split_episodes(datasets, cfg: TrainConfig) -> tuple[list, list, str]:
     """Episode-level split -> (train episodes, validation episodes, description of the validation pool)."""
     episodes = [e for ds in datasets for e in ds.episodes if e.meta.get("split") != "test"]
     complete = [i for i, e in enumerate(episodes) if bool(np.all(e.has_action))]
-    teacher = [i for i in complete if episodes[i].task == "teacher"]
+    # DAgger episodes (``ntp_lite.dagger``) carry teacher labels on student states: never validation, so every
+    # round is validated on the same held-out teacher episodes
+    teacher = [i for i in complete if episodes[i].task == "teacher"
+               and not str(episodes[i].meta.get("origin", "")).startswith("dagger:")]
     pool, source = (teacher, "teacher") if teacher else (complete, "complete")
     marked = [i for i in pool if episodes[i].meta.get("split") == "val"]
     if marked:
@@ -568,6 +571,12 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--staged", action="store_true", help="pre-train on observations, then fine-tune")
     parser.add_argument("--action-input-noise", type=float, default=None, metavar="STD",
                         help="Gaussian noise (normalised units) on the previous-action inputs while training")
+    parser.add_argument("--dagger-rounds", type=int, default=0, metavar="N",
+                        help="departs from the paper: N rounds of student rollouts relabelled by the teacher, each "
+                             "followed by retraining on the aggregate (ntp_lite.dagger); 0 = off")
+    parser.add_argument("--dagger-episodes", type=int, default=None, metavar="M",
+                        help="student episodes per DAgger round (default: 200; tiny preset 2)")
+    parser.add_argument("--jobs", type=int, default=1, help="parallel processes for DAgger's student rollouts")
 
 
 def config_from_args(args) -> TrainConfig:
@@ -594,6 +603,20 @@ def config_from_args(args) -> TrainConfig:
 def run_cli(args) -> dict:
     cfg = config_from_args(args)
     datasets = _open(args.data)
+    if args.dagger_rounds:
+        from ntp_lite import dagger
+
+        if args.dagger_rounds < 0:
+            raise ConfigError(f"--dagger-rounds: {args.dagger_rounds!r}; expected an int >= 0")
+        dcfg = for_preset(dagger.DaggerConfig, args.preset)
+        dcfg = dataclasses.replace(dcfg, rounds=args.dagger_rounds,
+                                   episodes=args.dagger_episodes if args.dagger_episodes is not None
+                                   else dcfg.episodes)
+        if args.resume or args.stop_after is not None:
+            raise ConfigError("--dagger-rounds: resumes by itself (rerun the same command); drop --resume/--stop-after")
+        workdir = Path(args.out) / f"dagger-{config_hash(cfg, dcfg, _data_id(datasets), args.seed)}"
+        r, rounds = dagger.run(cfg, datasets, workdir, dcfg, seed=args.seed, jobs=args.jobs)
+        return {**r.to_dict(), "dagger_rounds": rounds}
     workdir = Path(args.out) / f"train-{config_hash(cfg, _data_id(datasets))}"
     r = train(cfg, datasets, workdir, resume=args.resume, stop_after=args.stop_after)
     return r.to_dict()
