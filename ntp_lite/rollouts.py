@@ -105,7 +105,7 @@ class RolloutConfig:
     # perturbed starts: in this share of the episodes every actuated joint starts at the ``stand`` keyframe plus
     # N(0, start_perturbation²) [rad] (clipped to its range); the teacher has to catch the pose before walking
     perturbed_start_fraction: float = 0.0
-    start_perturbation: float = 0.05
+    start_perturbation: float = 0.03
 
     def __post_init__(self):
         if self.source not in SOURCES:
@@ -150,20 +150,25 @@ class RolloutConfig:
                                 hi=(0.8, 0.15, 0.5), backward_fraction=0.3)
             # no action noise: the model-based variant withholds its actions, noise would only blur its states
             return dataclasses.replace(base, source=source, commands=cmds, randomize=True,
-                                       episodes=max(1, base.episodes // 2), action_noise_levels=(0.0,))
+                                       episodes=max(1, base.episodes // 2), action_noise_levels=(0.0,),
+                                       perturbed_start_fraction=0.0, push_probability=0.0)
         if source not in SOURCES:
             raise ConfigError(f"RolloutConfig.source: unknown source {source!r}; expected one of {SOURCES}")
         return dataclasses.replace(base, source=source)
 
     # the recovery-data mix of the default and paper presets: per episode one noise level (a quarter of the
-    # episodes clean) and one start (from rest, or after 1 s of stepping in place); see data_cards/teacher_rollouts.md
+    # episodes clean), one start (from rest, or after 1 s of stepping in place; a quarter from a pose perturbed by
+    # σ 0.03 rad per joint, which the teacher catches in 40 / 40 probes, against 31 / 40 at σ 0.05) and in a fifth
+    # of the episodes one 60 N push; see data_cards/teacher_rollouts.md
     NOISE_MIX = (0.0, 0.01, 0.02, 0.03)
     WARMUP_MIX = (0.0, 1.0)
+    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX, perturbed_start_fraction=0.25,
+               start_perturbation=0.03, push_probability=0.2)
 
     @classmethod
     def default(cls) -> RolloutConfig:
         # 600 teacher episodes: ~8 % fall under the noise mix and are dropped (README, "Student")
-        return cls(episodes=600, action_noise_levels=cls.NOISE_MIX, warmup_levels=cls.WARMUP_MIX)
+        return cls(episodes=600, **cls.MIX)
 
     @classmethod
     def tiny(cls) -> RolloutConfig:
@@ -171,7 +176,7 @@ class RolloutConfig:
 
     @classmethod
     def paper(cls) -> RolloutConfig:
-        return cls(episodes=10_000, shard_size=100, action_noise_levels=cls.NOISE_MIX, warmup_levels=cls.WARMUP_MIX)
+        return cls(episodes=10_000, shard_size=100, **cls.MIX)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -301,7 +301,19 @@ def _check_card_against_code(source: str, card: dict) -> None:
     assert card["physics_dt_s"] == cfg.env.robot.timestep and card["dt_s"] == cfg.env.control_dt
     assert card["command_filter_tau_s"] == cfg.env.command_tau
     assert card["action_noise"]["tau_s"] == cfg.action_noise_tau
-    assert (cfg.push_probability == 0) == (card["pushes"] == "none")
+    for preset in card["sizes"]:
+        c = RolloutConfig.for_source(source, preset)
+        if card["pushes"] == "none":
+            assert c.push_probability == 0, (source, preset)
+        else:
+            assert card["pushes"]["probability"][preset] == c.push_probability, (source, preset)
+            assert card["pushes"]["force_n"] == list(c.push_force) and card["pushes"]["window_s"] == list(c.push_window)
+            assert card["pushes"]["duration_s"] == c.push_duration
+        if card.get("perturbed_starts", "none") == "none":
+            assert c.perturbed_start_fraction == 0, (source, preset)
+        else:
+            assert card["perturbed_starts"]["fraction"][preset] == c.perturbed_start_fraction, (source, preset)
+            assert card["perturbed_starts"]["sigma_rad"] == c.start_perturbation
     cr, rng_ = cfg.commands, card["command_ranges"]
     assert list(cr.mean) == card["command_mean"] and list(cr.std) == card["command_std"]
     for i, axis in enumerate(("vx", "vy", "yaw_rate")):
@@ -450,3 +462,60 @@ def test_bad_noise_and_warmup_flags_are_one_clear_line(tmp_path, flag, value):
 def test_bad_noise_config_names_the_field(field, value, named):
     with pytest.raises(ConfigError, match=f"RolloutConfig.{named}"):
         _tiny("teacher", **{field: value})
+
+
+# ----------------------------------------------------------------------------------------------------
+# perturbed starts
+def test_perturbed_start_sets_the_pose_and_is_recorded(env):
+    cfg = _tiny("teacher", perturbed_start_fraction=1.0, start_perturbation=0.03)
+    draws = _draw_episode(cfg, 4)
+    off = np.asarray(draws["joint_offset"])
+    assert off.shape == (ACTION_DIM,) and 0.005 < off.std() < 0.08
+    obs, _ = env.reset(options={"joint_offset": off})
+    plain, _ = env.reset()
+    np.testing.assert_allclose(obs[9:29] - plain[9:29], np.clip(plain[9:29] + off, env.action_low, env.action_high)
+                               - plain[9:29], atol=1e-5)
+    res, _ = run_episode(env, cfg, 4)
+    assert res.episode.meta["joint_offset"] == draws["joint_offset"]
+    # the other draws do not depend on the perturbation
+    assert _draw_episode(_tiny("teacher"), 4)["schedule"] == draws["schedule"]
+    assert "joint_offset" not in _draw_episode(_tiny("teacher"), 4)
+
+
+def test_bad_joint_offset_is_a_clear_error(env):
+    with pytest.raises(ValueError, match="joint_offset"):
+        env.reset(options={"joint_offset": np.zeros(3)})
+    with pytest.raises(ConfigError, match="start_perturbation"):
+        _tiny("teacher", start_perturbation=-0.1)
+    with pytest.raises(ConfigError, match="perturbed_start_fraction"):
+        _tiny("teacher", perturbed_start_fraction=2.0)
+
+
+def test_a_student_drives_while_the_teacher_labels(env):
+    """DAgger's episodes: the student's targets reach the servos, the teacher's are recorded."""
+
+    class Frozen:  # a "student" that holds the standing pose
+        def reset(self, n):
+            self.q = None
+
+        def act(self, obs):
+            if self.q is None:
+                self.q = obs[:, 9:29].copy()
+            return self.q
+
+    executed = []
+    step = env.step
+
+    def recording_step(action):
+        executed.append(np.asarray(action, float).copy())
+        return step(action)
+
+    env.step = recording_step
+    try:
+        res, _ = run_episode(env, _tiny("teacher", fixed_command=(0.5, 0.0, 0.0), warmup=0.0), 1, student=Frozen())
+    finally:
+        del env.step
+    executed = np.asarray(executed)
+    assert np.ptp(executed, axis=0).max() < 1e-6  # the student held still ...
+    assert np.ptp(res.episode.action, axis=0).max() > 0.1  # ... while the teacher's labels kept walking
+    assert abs(res.base_pos[-1, 0] - res.base_pos[0, 0]) < 0.1  # and the robot stayed where it stood
