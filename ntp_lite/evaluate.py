@@ -1,10 +1,25 @@
-"""Closed-loop evaluation: the paper's tracking-error protocol, for the teacher or a trained student.
+"""Closed-loop evaluation: the paper's tracking-error protocol and the scenarios beyond it, for any policy.
 
-Protocol (paper §Experiments, SPEC §1): each episode starts at rest (the ``stand`` keyframe) with one constant
-command — heading velocity U[0.35, 0.70] m/s, yaw rate U[-0.4, 0.4] rad/s, lateral 0 — for 10 s. The desired
-planar trajectory x*(t) integrates the command from the start pose (heading ψ*(t) = ψ0 + ω·t). The tracking error
-of an episode is (1/T)·Σ_t ‖x(t) - x*(t)‖ over the planar base position. A fallen robot stays where it fell, so a
-fall keeps accumulating error. We report the mean over N = 245 episodes, a bootstrap 95% CI and the fall rate.
+Protocol (paper §Experiments): each episode starts at rest (the ``stand`` keyframe) with one constant command —
+heading velocity U[0.35, 0.70] m/s, yaw rate U[-0.4, 0.4] rad/s, lateral 0 — for 10 s. The desired planar
+trajectory x*(t) integrates the command from the start pose (heading ψ*(t) = ψ0 + ω·t). The tracking error of an
+episode is (1/T)·Σ_t ‖x(t) - x*(t)‖ over the planar base position. A fallen robot stays where it fell, so a fall
+keeps accumulating error. We report the mean over N = 245 episodes, a bootstrap 95 % CI and the fall rate.
+
+Scenarios (:data:`SCENARIOS`; each a table of cases, one episode per row, the same for every policy compared):
+
+* ``protocol`` — the above;
+* ``yaw`` — trajectory adherence at 0.5 m/s with the yaw rates {0, ±0.05, ±0.1, ±0.2, ±0.3, ±0.4} rad/s (the
+  paper's figure of desired and actual paths);
+* ``gait`` — straight walking at 0.5 m/s: the left knee's phase portrait and its regularity (``ntp_lite.gait``);
+* ``command`` — commands the action-labelled data does not hold (backward to -0.5 m/s) or holds at its edge
+  (lateral ±0.15 m/s);
+* ``push`` / ``friction`` / ``payload`` / ``legs`` — a push of each force in four directions, the floor's
+  friction, a mass on the torso, longer or shorter legs, each while walking straight at 0.5 m/s.
+
+Outside the protocol every scenario runs ``repeats`` episodes per cell, each from the stand pose with its own
+seeded joint offset (``start_jitter``, σ 0.01 rad): the simulation is deterministic, so without it repeats would
+be copies. Falls are counted, never dropped.
 """
 
 from __future__ import annotations
@@ -14,31 +29,53 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+import mujoco
 import numpy as np
+import pandas as pd
 
 from ntp_lite.config import ConfigError, for_preset
-from ntp_lite.robot import build_model
+from ntp_lite.dataset import ACTION_DIM
+from ntp_lite.robot import TORSO_BODY, build_model
 from ntp_lite.sim import DigitEnv, EnvConfig, yaw_of
 from ntp_lite.teacher import Teacher, TeacherConfig
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    episodes: int = 245
+    episodes: int = 245  # protocol episodes
     seconds: float = 10.0
     heading_velocity: tuple[float, float] = (0.35, 0.70)  # [m/s]
     yaw_rate: tuple[float, float] = (-0.4, 0.4)  # [rad/s]
     lateral: float = 0.0
     bootstrap: int = 2000
     batch: int = 35  # envs stepped together (one batched policy call per tick)
+    # the other scenarios
+    repeats: int = 5  # episodes per cell
+    start_jitter: float = 0.01  # σ [rad] of the per-episode joint offset at the start (not in the protocol)
+    speed: float = 0.5  # [m/s] forward command of the yaw, gait and sweep scenarios
+    yaw_rates: tuple[float, ...] = (0.0, 0.05, -0.05, 0.1, -0.1, 0.2, -0.2, 0.3, -0.3, 0.4, -0.4)
+    unseen_commands: tuple[tuple[float, float, float], ...] = ((-0.25, 0.0, 0.0), (-0.5, 0.0, 0.0),
+                                                               (0.0, 0.15, 0.0), (0.0, -0.15, 0.0))
+    push_forces: tuple[float, ...] = (40.0, 80.0, 120.0, 160.0)  # [N]
+    push_directions: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)  # [deg] 0 = forward, 90 = left
+    push_time: float = 4.0  # [s]
+    push_duration: float = 0.1  # [s]
+    frictions: tuple[float, ...] = (0.2, 0.3, 0.5, 1.0)  # floor sliding friction (the robot's floor: 1.0)
+    payloads: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0)  # [kg] on the torso (the robot: ~48 kg)
+    leg_scales: tuple[float, ...] = (0.9, 0.95, 1.0, 1.05, 1.1)
 
     def __post_init__(self):
-        if self.episodes < 1:
-            raise ConfigError(f"EvalConfig.episodes: {self.episodes!r}; expected >= 1")
+        for name in ("episodes", "batch", "repeats"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ConfigError(f"EvalConfig.{name}: {getattr(self, name)!r}; expected an int >= 1")
         if self.seconds <= 0:
             raise ConfigError(f"EvalConfig.seconds: {self.seconds!r}; expected > 0")
-        if self.batch < 1:
-            raise ConfigError(f"EvalConfig.batch: {self.batch!r}; expected >= 1")
+        if not (0 <= self.start_jitter <= 0.1):
+            raise ConfigError(f"EvalConfig.start_jitter: {self.start_jitter!r}; expected [0, 0.1] rad")
+        if not self.push_time > 0:
+            raise ConfigError(f"EvalConfig.push_time: {self.push_time!r}; expected > 0 s")
+        if any(f < 0 for f in self.frictions) or any(m < 0 for m in self.payloads):
+            raise ConfigError(f"EvalConfig.frictions/payloads: {self.frictions!r}, {self.payloads!r}; expected >= 0")
 
     @classmethod
     def default(cls) -> EvalConfig:
@@ -46,7 +83,9 @@ class EvalConfig:
 
     @classmethod
     def tiny(cls) -> EvalConfig:
-        return cls(episodes=4, seconds=2.0, bootstrap=200, batch=2)
+        return cls(episodes=4, seconds=2.0, bootstrap=200, batch=2, repeats=1, push_time=1.0,
+                   yaw_rates=(0.0, 0.4), push_forces=(80.0,), push_directions=(90.0,), frictions=(0.3,),
+                   payloads=(10.0,), leg_scales=(1.1,), unseen_commands=((-0.5, 0.0, 0.0),))
 
     @classmethod
     def paper(cls) -> EvalConfig:
@@ -109,9 +148,95 @@ def reference_path(command, steps: int, dt: float, xy0, yaw0: float) -> np.ndarr
     return np.asarray(xy0)[None, :2] + dx @ R.T
 
 
+# --- scenarios: one table of cases each ------------------------------------------------------------------------
+CASE_COLUMNS = ("cell", "vx", "vy", "yaw_rate", "push_fx", "push_fy", "push_time", "push_duration", "friction",
+                "payload", "leg_scale", "jitter_seed")
+
+
+def _cases(rows: list[dict]) -> pd.DataFrame:
+    """Fill the defaults of a list of case dicts (no push, the robot's floor, no payload, nominal legs)."""
+    base = {"vx": 0.0, "vy": 0.0, "yaw_rate": 0.0, "push_fx": 0.0, "push_fy": 0.0, "push_time": np.nan,
+            "push_duration": 0.0, "friction": np.nan, "payload": 0.0, "leg_scale": 1.0, "jitter_seed": -1}
+    return pd.DataFrame([{**base, **r} for r in rows], columns=list(CASE_COLUMNS))
+
+
+def _repeat(cfg: EvalConfig, seed: int, cells: list[tuple[str, dict]]) -> pd.DataFrame:
+    """``cfg.repeats`` episodes per cell, each from the stand pose jittered by its own seeded offset."""
+    return _cases([{"cell": name, **case, "jitter_seed": seed * 100_000 + i * cfg.repeats + r}
+                   for i, (name, case) in enumerate(cells) for r in range(cfg.repeats)])
+
+
+def protocol_cases(cfg: EvalConfig, seed: int) -> pd.DataFrame:
+    """The paper's protocol: ``cfg.episodes`` random commands (:func:`sample_commands`), unperturbed starts."""
+    c = sample_commands(cfg, seed)
+    return _cases([{"cell": "protocol", "vx": vx, "vy": vy, "yaw_rate": wz} for vx, vy, wz in c])
+
+
+def yaw_cases(cfg: EvalConfig, seed: int) -> pd.DataFrame:
+    """Trajectory adherence (the paper's figure): ``cfg.speed`` with each of ``cfg.yaw_rates``."""
+    return _repeat(cfg, seed, [(f"yaw {w:+.2f}", {"vx": cfg.speed, "yaw_rate": w}) for w in cfg.yaw_rates])
+
+
+def gait_cases(cfg: EvalConfig, seed: int, command=None) -> pd.DataFrame:
+    """Straight walking at ``cfg.speed`` (or ``command``) for the gait numbers (``ntp_lite.gait``)."""
+    vx, vy, wz = command if command is not None else (cfg.speed, 0.0, 0.0)
+    return _repeat(cfg, seed, [("gait", {"vx": vx, "vy": vy, "yaw_rate": wz})])
+
+
+def command_cases(cfg: EvalConfig, seed: int, command=None) -> pd.DataFrame:
+    """Commands outside the action-labelled data (backward) or at its edge (lateral); or one ``command``."""
+    cmds = [tuple(command)] if command is not None else list(cfg.unseen_commands)
+    return _repeat(cfg, seed, [(f"command ({vx:+.2f}, {vy:+.2f}, {wz:+.2f})", {"vx": vx, "vy": vy, "yaw_rate": wz})
+                               for vx, vy, wz in cmds])
+
+
+def push_cases(cfg: EvalConfig, seed: int, command=None, push=None) -> pd.DataFrame:
+    """Pushes of each force in each direction (0° = forward, 90° = left) at ``cfg.push_time``, walking straight."""
+    vx, vy, wz = command if command is not None else (cfg.speed, 0.0, 0.0)
+    forces, at = ((push[0],), push[1]) if push is not None else (cfg.push_forces, cfg.push_time)
+    if not 0 < at < cfg.seconds:
+        raise ConfigError(f"push time: {at!r} s; expected inside the episode, (0, {cfg.seconds}) s")
+    cells = []
+    for f in forces:
+        for deg in cfg.push_directions:
+            a = np.deg2rad(deg)
+            cells.append((f"push {f:g} N @ {deg:g} deg", {"vx": vx, "vy": vy, "yaw_rate": wz, "push_fx": f * np.cos(a),
+                                                          "push_fy": f * np.sin(a), "push_time": at,
+                                                          "push_duration": cfg.push_duration}))
+    return _repeat(cfg, seed, cells)
+
+
+def _sweep(cfg, seed, column, values, unit, command):
+    vx, vy, wz = command if command is not None else (cfg.speed, 0.0, 0.0)
+    return _repeat(cfg, seed, [(f"{column} {v:g}{unit}", {"vx": vx, "vy": vy, "yaw_rate": wz, column: float(v)})
+                               for v in values])
+
+
+def friction_cases(cfg: EvalConfig, seed: int, command=None, friction=None) -> pd.DataFrame:
+    """Floor sliding friction μ (the robot's floor has 1.0), walking straight."""
+    return _sweep(cfg, seed, "friction", [friction] if friction is not None else cfg.frictions, "", command)
+
+
+def payload_cases(cfg: EvalConfig, seed: int, command=None, payload=None) -> pd.DataFrame:
+    """A point mass [kg] added at the torso's centre of mass, walking straight."""
+    return _sweep(cfg, seed, "payload", [payload] if payload is not None else cfg.payloads, " kg", command)
+
+
+def legs_cases(cfg: EvalConfig, seed: int, command=None, leg_scale=None) -> pd.DataFrame:
+    """Every leg segment below the hip scaled (``RobotConfig.leg_scale``), walking straight."""
+    return _sweep(cfg, seed, "leg_scale", [leg_scale] if leg_scale is not None else cfg.leg_scales, "x", command)
+
+
+SCENARIOS = {"protocol": protocol_cases, "yaw": yaw_cases, "gait": gait_cases, "command": command_cases,
+             "push": push_cases, "friction": friction_cases, "payload": payload_cases, "legs": legs_cases}
+
+
+# --- running cases ----------------------------------------------------------------------------------------------
 @dataclass
 class EvalResult:
-    commands: np.ndarray  # (N, 3)
+    """Per-episode traces of a set of cases, in the cases' order; ``table()`` and ``summary()`` read them."""
+
+    cases: pd.DataFrame
     errors: np.ndarray  # (N,) tracking error per episode [m]
     fell: np.ndarray  # (N,) bool
     fall_time: np.ndarray  # (N,) [s], nan if no fall
@@ -120,12 +245,58 @@ class EvalResult:
     yaw: np.ndarray  # (N, T)
     joint_pos: np.ndarray  # (N, T, 20)
     joint_vel: np.ndarray  # (N, T, 20)
+    feet: np.ndarray  # (N, T, 2, 3) foot-site positions [m]
+    contact: np.ndarray  # (N, T, 2) bool, foot touching the floor
+    dt: float = 0.02
+
+    @property
+    def commands(self) -> np.ndarray:
+        return self.cases[["vx", "vy", "yaw_rate"]].to_numpy()
+
+    def achieved(self) -> np.ndarray:
+        """(N, 3) heading-frame (vx, vy) [m/s] and yaw rate [rad/s], means over the last half of each episode."""
+        v = np.diff(self.paths, axis=1) / self.dt  # world frame, (N, T-1, 2)
+        c, s = np.cos(self.yaw[:, 1:]), np.sin(self.yaw[:, 1:])
+        vh = np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+        w = np.diff(np.unwrap(self.yaw, axis=1), axis=1) / self.dt
+        half = slice(vh.shape[1] // 2, None)
+        return np.concatenate([vh[:, half].mean(axis=1), w[:, half].mean(axis=1, keepdims=True)], axis=1)
+
+    def table(self) -> pd.DataFrame:
+        """One row per episode: the case, its tracking error, fall, fall time and achieved velocities."""
+        a = self.achieved()
+        return self.cases.assign(tracking_error=self.errors, fell=self.fell, fall_time=self.fall_time,
+                                 achieved_vx=a[:, 0], achieved_vy=a[:, 1], achieved_yaw_rate=a[:, 2])
+
+    def gait(self, skip_s: float = 2.0) -> pd.DataFrame:
+        """One row per episode of ``ntp_lite.gait.gait_metrics`` (from ``skip_s`` on, up to a fall)."""
+        from ntp_lite.gait import gait_metrics
+
+        rows = []
+        for i in range(len(self.errors)):
+            T = int(round(self.fall_time[i] / self.dt)) if self.fell[i] else self.paths.shape[1]
+            rows.append(gait_metrics(self.joint_pos[i, :T], self.joint_vel[i, :T], self.feet[i, :T],
+                                     self.contact[i, :T], self.yaw[i, :T], self.dt, skip_s))
+        return pd.concat([self.cases[["cell"]].reset_index(drop=True), pd.DataFrame(rows)], axis=1)
 
     def summary(self, bootstrap: int = 2000, seed: int = 0) -> dict:
-        lo, hi = bootstrap_ci(self.errors, bootstrap, seed)
-        return {"tracking_error_mean": float(self.errors.mean()), "tracking_error_ci95": [lo, hi],
-                "fall_rate": float(self.fell.mean()), "falls": int(self.fell.sum()),
-                "episodes": int(len(self.errors))}
+        """The CLI's metrics over every episode: tracking error (mean, bootstrap 95 % CI), falls, velocities."""
+        return _summary(self.table(), bootstrap, seed)
+
+    def cells(self, bootstrap: int = 2000, seed: int = 0) -> pd.DataFrame:
+        """:meth:`summary` per cell of the scenario (a yaw rate, a push, a friction, …), in the cases' order."""
+        t = self.table()
+        rows = [{"cell": name, **_summary(g, bootstrap, seed)} for name, g in t.groupby("cell", sort=False)]
+        return pd.DataFrame(rows)
+
+
+def _summary(t: pd.DataFrame, bootstrap: int, seed: int) -> dict:
+    err = t["tracking_error"].to_numpy()
+    lo, hi = bootstrap_ci(err, bootstrap, seed)
+    return {"tracking_error_mean": float(err.mean()), "tracking_error_ci95": [lo, hi],
+            "fall_rate": float(t["fell"].mean()), "falls": int(t["fell"].sum()), "episodes": int(len(t)),
+            "achieved_vx_mean": float(t["achieved_vx"].mean()), "achieved_vy_mean": float(t["achieved_vy"].mean()),
+            "achieved_yaw_rate_mean": float(t["achieved_yaw_rate"].mean())}
 
 
 def bootstrap_ci(x: np.ndarray, n: int = 2000, seed: int = 0, level: float = 0.95) -> tuple[float, float]:
@@ -137,66 +308,120 @@ def bootstrap_ci(x: np.ndarray, n: int = 2000, seed: int = 0, level: float = 0.9
     return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
 
 
-def run_batch(policy: BatchPolicy, commands: np.ndarray, env_cfg: EnvConfig) -> dict:
-    """Roll out one batch of envs in lockstep under ``policy``; returns per-episode traces."""
-    model = build_model(env_cfg.robot)  # one compiled model; each env has its own MjData
-    envs = [DigitEnv(env_cfg, model=model) for _ in range(len(commands))]
-    obs = np.stack([e.reset(options={"command": tuple(c)})[0] for e, c in zip(envs, commands, strict=True)])
+GROUP = ["friction", "payload", "leg_scale"]  # what changes the compiled model: one model per group
+
+
+def _world(env_cfg: EnvConfig, friction: float, payload: float, leg_scale: float):
+    """The compiled model of one group of cases."""
+    robot = env_cfg.robot
+    if np.isfinite(friction):
+        robot = dataclasses.replace(robot, floor_friction=(float(friction), *robot.floor_friction[1:]))
+    if leg_scale != robot.leg_scale:
+        robot = dataclasses.replace(robot, leg_scale=float(leg_scale))
+    model = build_model(robot)
+    if payload:
+        torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, TORSO_BODY)
+        model.body_mass[torso] += payload  # a point mass at the torso's CoM: its inertia about the CoM is unchanged
+        mujoco.mj_setConst(model, mujoco.MjData(model))
+    return model
+
+
+def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, start_jitter: float = 0.0) -> dict:
+    """Roll out one batch of cases of one group (same friction, payload, legs) in lockstep under ``policy``."""
+    first = cases.iloc[0]
+    model = _world(env_cfg, first["friction"], first["payload"], first["leg_scale"])
+    envs = [DigitEnv(env_cfg, model=model) for _ in range(len(cases))]
+    obs = []
+    for e, (_, c) in zip(envs, cases.iterrows(), strict=True):
+        off = None
+        if c["jitter_seed"] >= 0 and start_jitter > 0:
+            off = start_jitter * np.random.default_rng(int(c["jitter_seed"])).standard_normal(ACTION_DIM)
+        obs.append(e.reset(options={"command": (c["vx"], c["vy"], c["yaw_rate"]), "joint_offset": off})[0])
+    obs = np.stack(obs)
     policy.reset(envs)
-    T = env_cfg.max_steps
-    B = len(envs)
+    T, B = env_cfg.max_steps, len(envs)
     xy, yaw = np.zeros((B, T, 2)), np.zeros((B, T))
-    qj, dqj = np.zeros((B, T, 20)), np.zeros((B, T, 20))
+    qj, dqj = np.zeros((B, T, ACTION_DIM)), np.zeros((B, T, ACTION_DIM))
+    feet, contact = np.zeros((B, T, 2, 3)), np.zeros((B, T, 2), bool)
     alive = np.ones(B, bool)
     fall_time = np.full(B, np.nan)
     start = [(e.data.qpos[0:2].copy(), float(yaw_of(e.data.qpos[3:7]))) for e in envs]
+    push_k = [int(round(t / env_cfg.control_dt)) if np.isfinite(t) else -1 for t in cases["push_time"]]
+    push_f = cases[["push_fx", "push_fy"]].to_numpy()
+    idx = envs[0].idx
     for k in range(T):
         actions = policy.act(envs, obs)
         for b, e in enumerate(envs):
             if alive[b]:
+                if k == push_k[b]:
+                    e.push(push_f[b], float(cases["push_duration"].iloc[b]))
                 o, _, term, _, info = e.step(actions[b])
                 obs[b] = o
                 if term:
                     alive[b] = False
                     fall_time[b] = info["time"]
-            xy[b, k] = e.data.qpos[0:2]
-            yaw[b, k] = yaw_of(e.data.qpos[3:7])
+            d = e.data
+            xy[b, k] = d.qpos[0:2]
+            yaw[b, k] = yaw_of(d.qpos[3:7])
             qj[b, k] = obs[b, 9:29]
             dqj[b, k] = obs[b, 29:49]
+            feet[b, k] = d.site_xpos[idx.foot_sites]
+            g = d.contact.geom[: d.ncon]
+            touch = g[(g == idx.floor_geom).any(axis=1)].ravel()
+            contact[b, k] = np.isin(idx.foot_geoms, touch)
     for e in envs:
         e.close()
-    refs = np.stack([reference_path(c, T + 1, env_cfg.control_dt, s[0], s[1])[1:] for c, s in
-                     zip(commands, start, strict=True)])
-    return {"xy": xy, "yaw": yaw, "qj": qj, "dqj": dqj, "fell": ~alive, "fall_time": fall_time, "refs": refs}
+    refs = np.stack([reference_path(tuple(c), T + 1, env_cfg.control_dt, s[0], s[1])[1:] for c, s in
+                     zip(cases[["vx", "vy", "yaw_rate"]].to_numpy(), start, strict=True)])
+    return {"xy": xy, "yaw": yaw, "qj": qj, "dqj": dqj, "feet": feet, "contact": contact, "fell": ~alive,
+            "fall_time": fall_time, "refs": refs}
 
 
-def evaluate(policy_factory, cfg: EvalConfig | None = None, *, seed: int = 0, jobs: int = 1,
-             env_cfg: EnvConfig | None = None) -> EvalResult:
-    """Run the protocol. ``policy_factory()`` returns a fresh :class:`BatchPolicy` (called once per batch, so it
-    can be used from worker processes; it must be picklable when ``jobs > 1``)."""
+def run_cases(policy_factory, cases: pd.DataFrame, cfg: EvalConfig | None = None, *, jobs: int = 1,
+              env_cfg: EnvConfig | None = None) -> EvalResult:
+    """Roll out every case (one episode each) and return the traces in the cases' order.
+
+    Cases of one group (friction, payload, legs) share a compiled model and are stepped in lockstep batches of at
+    most ``cfg.batch`` envs with one batched policy call per tick; batches run in ``jobs`` processes.
+    ``policy_factory()`` returns a fresh :class:`BatchPolicy` per batch (picklable when ``jobs > 1``).
+    """
     cfg = cfg or EvalConfig.default()
     env_cfg = dataclasses.replace(env_cfg or EnvConfig.default(), episode_seconds=cfg.seconds)
-    commands = sample_commands(cfg, seed)
-    n_batches = max(min(jobs, len(commands)), -(-len(commands) // cfg.batch))
-    batches = np.array_split(commands, n_batches)
+    cases = cases.reset_index(drop=True)
+    batches = []
+    for _, g in cases.groupby(GROUP, sort=False, dropna=False):
+        n = max(min(jobs, len(g)), -(-len(g) // cfg.batch))
+        batches += [g.iloc[ix] for ix in np.array_split(np.arange(len(g)), n)]
     if jobs > 1 and len(batches) > 1:
         from joblib import Parallel, delayed
 
-        outs = Parallel(n_jobs=jobs)(delayed(_batch_job)(policy_factory, b, env_cfg) for b in batches)
+        outs = Parallel(n_jobs=jobs)(delayed(_batch_job)(policy_factory, b, env_cfg, cfg.start_jitter)
+                                     for b in batches)
     else:
-        outs = [_batch_job(policy_factory, b, env_cfg) for b in batches]
+        outs = [_batch_job(policy_factory, b, env_cfg, cfg.start_jitter) for b in batches]
+    order = np.argsort(np.concatenate([b.index.to_numpy() for b in batches]), kind="stable")
 
     def cat(key):
-        return np.concatenate([o[key] for o in outs])
+        return np.concatenate([o[key] for o in outs])[order]
 
     xy, refs = cat("xy"), cat("refs")
-    errors = np.linalg.norm(xy - refs, axis=2).mean(axis=1)
-    return EvalResult(commands=commands, errors=errors, fell=cat("fell"), fall_time=cat("fall_time"), paths=xy,
-                      refs=refs, yaw=cat("yaw"), joint_pos=cat("qj"), joint_vel=cat("dqj"))
+    return EvalResult(cases=cases, errors=np.linalg.norm(xy - refs, axis=2).mean(axis=1), fell=cat("fell"),
+                      fall_time=cat("fall_time"), paths=xy, refs=refs, yaw=cat("yaw"), joint_pos=cat("qj"),
+                      joint_vel=cat("dqj"), feet=cat("feet"), contact=cat("contact"), dt=env_cfg.control_dt)
 
 
-def _batch_job(policy_factory, commands, env_cfg):
-    return run_batch(policy_factory(), commands, env_cfg)
+def evaluate(policy_factory, cfg: EvalConfig | None = None, *, seed: int = 0, jobs: int = 1,
+             env_cfg: EnvConfig | None = None, scenario: str = "protocol", **options) -> EvalResult:
+    """Run one scenario (default: the paper's protocol) for one policy. ``options`` go to the scenario's case
+    function (``command``, ``push`` = (force N, time s), ``friction``, ``payload``, ``leg_scale``)."""
+    cfg = cfg or EvalConfig.default()
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"scenario: unknown scenario {scenario!r}; expected one of {tuple(SCENARIOS)}")
+    return run_cases(policy_factory, SCENARIOS[scenario](cfg, seed, **options), cfg, jobs=jobs, env_cfg=env_cfg)
+
+
+def _batch_job(policy_factory, cases, env_cfg, start_jitter):
+    return run_batch(policy_factory(), cases, env_cfg, start_jitter)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -216,17 +441,64 @@ class StudentFactory:
         return StudentBatchPolicy(StudentPolicy.from_checkpoint(self.checkpoint))
 
 
+def _parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(sep))
+    except ValueError:
+        vals = ()
+    if len(vals) != n or not np.all(np.isfinite(vals)):
+        raise ConfigError(f"{flag}: expected {n} finite numbers separated by {sep!r}, got {text!r}")
+    return vals
+
+
 def add_cli_arguments(parser) -> None:
     parser.add_argument("--policy", required=True,
                         help="'teacher', 'pretrained' (the shipped default student) or a student checkpoint path")
-    parser.add_argument("--episodes", type=int, default=None, help="episodes (default: preset, 245)")
+    parser.add_argument("--scenario", default="protocol", choices=tuple(SCENARIOS),
+                        help="which evaluation (module docstring of ntp_lite.evaluate); default: the paper's protocol")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="protocol: episodes (default 245); other scenarios: episodes per cell (default 5)")
+    parser.add_argument("--command", default=None, metavar="VX,VY,WZ",
+                        help="the command of the command/gait/push/friction/payload/legs scenarios; write negatives "
+                             "as --command=-0.5,0,0")
+    parser.add_argument("--push", default=None, metavar="FORCE_N@TIME_S", help="push scenario: one force and time")
+    parser.add_argument("--friction", type=float, default=None, metavar="MU", help="friction scenario: one μ")
+    parser.add_argument("--payload", type=float, default=None, metavar="KG", help="payload scenario: one mass")
+    parser.add_argument("--leg-scale", type=float, default=None, metavar="S", help="legs scenario: one scale")
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+
+
+def _scenario_options(args, cfg: EvalConfig) -> dict:
+    """The CLI's scenario flags as :func:`evaluate` options; a flag the scenario does not take is an error."""
+    takes = {"command": ("command", "gait", "push", "friction", "payload", "legs"), "push": ("push",),
+             "friction": ("friction",), "payload": ("payload",), "leg_scale": ("legs",)}
+    opts = {}
+    for name, scenarios in takes.items():
+        value = getattr(args, name)
+        if value is None:
+            continue
+        flag = "--" + name.replace("_", "-")
+        if args.scenario not in scenarios:
+            raise ConfigError(f"{flag}: not used by --scenario {args.scenario}; it applies to {', '.join(scenarios)}")
+        if name == "command":
+            value = _parse_floats(flag, value, 3)
+        elif name == "push":
+            value = _parse_floats(flag, value, 2, "@")
+            if value[0] < 0 or not 0 < value[1] < cfg.seconds:
+                raise ConfigError(f"{flag}: {args.push!r}; expected FORCE_N >= 0 @ TIME_S in (0, {cfg.seconds})")
+        elif not np.isfinite(value) or value < 0 or (name == "leg_scale" and not 0.8 <= value <= 1.2):
+            raise ConfigError(f"{flag}: {value!r}; expected " + ("[0.8, 1.2]" if name == "leg_scale" else ">= 0"))
+        opts[name] = value
+    return opts
 
 
 def run_cli(args) -> dict:
     cfg = for_preset(EvalConfig, args.preset)
     if args.episodes is not None:
-        cfg = dataclasses.replace(cfg, episodes=args.episodes)
+        if args.episodes < 1:
+            raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
+        cfg = dataclasses.replace(cfg, **{"episodes" if args.scenario == "protocol" else "repeats": args.episodes})
+    options = _scenario_options(args, cfg)
     if args.policy == "teacher":
         factory, tag = teacher_factory, "teacher"
     else:
@@ -242,8 +514,21 @@ def run_cli(args) -> dict:
             tag = f"student-{ckpt.parent.name if ckpt.is_file() else ckpt.name}"
         load_checkpoint(ckpt)  # a missing or corrupt file fails here, naming it, before any worker starts
         factory = StudentFactory(ckpt)
-    res = evaluate(factory, cfg, seed=args.seed, jobs=args.jobs)
+    res = evaluate(factory, cfg, seed=args.seed, jobs=args.jobs, scenario=args.scenario, **options)
     out = Path(args.out) / "eval"
     out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / f"{tag}-seed{args.seed}.npz", commands=res.commands, errors=res.errors, fell=res.fell)
-    return {**res.summary(cfg.bootstrap, args.seed), "policy": args.policy}
+    stem = f"{tag}-seed{args.seed}" if args.scenario == "protocol" else f"{tag}-{args.scenario}-seed{args.seed}"
+    if args.scenario == "protocol":
+        np.savez(out / f"{stem}.npz", commands=res.commands, errors=res.errors, fell=res.fell)
+    table = res.table()
+    if args.scenario == "gait":
+        table = pd.concat([table, res.gait().drop(columns="cell")], axis=1)
+    table.to_csv(out / f"{stem}.csv", index=False)
+    metrics = {**res.summary(cfg.bootstrap, args.seed), "policy": args.policy, "scenario": args.scenario,
+               "table": str(out / f"{stem}.csv")}
+    if args.scenario != "protocol":
+        metrics["cells"] = res.cells(cfg.bootstrap, args.seed).to_dict(orient="records")
+    if args.scenario == "gait":
+        g = res.gait().drop(columns="cell")
+        metrics["gait"] = {k: (None if pd.isna(v) else float(v)) for k, v in g.mean(numeric_only=True).items()}
+    return metrics

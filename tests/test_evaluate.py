@@ -116,3 +116,96 @@ def test_cli_evaluate_rejects_a_missing_checkpoint(tmp_path):
 def test_bad_eval_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=f"EvalConfig.{field}"):
         EvalConfig(**{field: value})
+
+
+# ----------------------------------------------------------------------------------------------------
+# scenarios
+from ntp_lite.evaluate import SCENARIOS, _world, run_cases  # noqa: E402
+from ntp_lite.sim import EnvConfig  # noqa: E402
+
+
+def test_every_scenario_makes_the_same_cases_for_the_same_seed():
+    cfg = EvalConfig.default()
+    for name, make in SCENARIOS.items():
+        a, b = make(cfg, 3), make(cfg, 3)
+        pd_equal = a.equals(b)
+        assert pd_equal, name
+        assert len(a) == (cfg.episodes if name == "protocol" else cfg.repeats * a["cell"].nunique()), name
+    yaw = SCENARIOS["yaw"](cfg, 0)
+    assert sorted(yaw.groupby("cell")["yaw_rate"].first()) == sorted(cfg.yaw_rates)
+    assert (yaw["vx"] == 0.5).all() and yaw["jitter_seed"].is_unique
+    push = SCENARIOS["push"](cfg, 0)
+    f = np.hypot(push["push_fx"], push["push_fy"])
+    assert sorted(set(np.round(f, 6))) == sorted(cfg.push_forces) and push["cell"].nunique() == 16
+    back = SCENARIOS["command"](cfg, 0)
+    assert back["vx"].min() == -0.5
+
+
+def test_world_applies_friction_payload_and_legs():
+    import mujoco
+
+    env_cfg = EnvConfig.tiny()
+    plain = _world(env_cfg, np.nan, 0.0, 1.0)
+    heavy = _world(env_cfg, 0.3, 10.0, 1.1)
+    floor = mujoco.mj_name2id(plain, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    assert plain.geom_friction[floor, 0] == 1.0 and heavy.geom_friction[floor, 0] == pytest.approx(0.3)
+    assert heavy.body_subtreemass[0] == pytest.approx(plain.body_subtreemass[0] + 10.0)
+    assert heavy.key_qpos[0, 2] > plain.key_qpos[0, 2] + 0.03  # longer legs stand taller
+
+
+def test_cases_of_several_worlds_come_back_in_order_and_a_shove_is_a_fall():
+    cfg = dataclasses.replace(EvalConfig.tiny(), seconds=1.5, batch=3)
+    from ntp_lite.evaluate import _cases
+
+    cases = _cases([{"cell": "a", "vx": 0.3, "friction": 0.5}, {"cell": "shove", "vx": 0.3, "push_fx": 3000.0,
+                    "push_time": 0.5, "push_duration": 0.2}, {"cell": "b", "vx": 0.3, "friction": 0.5},
+                    {"cell": "c", "vx": 0.3}])
+    res = run_cases(teacher_factory, cases, cfg)
+    t = res.table()
+    assert list(t["cell"]) == ["a", "shove", "b", "c"]
+    assert t["fell"].tolist() == [False, True, False, False]
+    assert 0.5 < t.loc[1, "fall_time"] < 1.5
+    # a and b are the same case in the same world: the same episode
+    np.testing.assert_array_equal(res.paths[0], res.paths[2])
+    s = res.summary(cfg.bootstrap)
+    assert s["falls"] == 1 and {"achieved_vx_mean", "achieved_vy_mean", "achieved_yaw_rate_mean"} <= s.keys()
+    assert list(res.cells(cfg.bootstrap)["cell"]) == ["a", "shove", "b", "c"]
+
+
+def test_achieved_velocity_of_a_walking_teacher():
+    cfg = dataclasses.replace(EvalConfig.tiny(), seconds=4.0, repeats=1)
+    res = evaluate(teacher_factory, cfg, scenario="gait", command=(0.4, 0.0, 0.3))
+    t = res.table()
+    assert not t["fell"].any()
+    assert t["achieved_vx"].iloc[0] == pytest.approx(0.4, abs=0.12)
+    assert t["achieved_yaw_rate"].iloc[0] == pytest.approx(0.3, abs=0.12)
+    assert abs(t["achieved_vy"].iloc[0]) < 0.1
+    g = res.gait(skip_s=1.0)
+    assert g["steps"].iloc[0] >= 5 and 0.25 < g["step_period_mean_s"].iloc[0] < 0.5
+
+
+def test_cli_scenario_prints_cells_and_writes_the_table(tmp_path, capsys):
+    assert cli.main(["evaluate", "--preset", "tiny", "--policy", "teacher", "--scenario", "push", "--push", "80@1.0",
+                     "--out", str(tmp_path)]) == 0
+    m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("tracking_error_mean", "tracking_error_ci95", "fall_rate", "falls", "episodes", "achieved_vx_mean",
+                "achieved_vy_mean", "achieved_yaw_rate_mean"):
+        assert key in m, key
+    assert m["scenario"] == "push" and [c["cell"] for c in m["cells"]] == ["push 80 N @ 90 deg"]
+    import pandas as pd
+
+    t = pd.read_csv(m["table"])
+    assert len(t) == m["episodes"] == 1 and t["push_fy"].iloc[0] == pytest.approx(80.0)
+
+
+@pytest.mark.parametrize("argv, named", [(["--scenario", "yaw", "--push", "80@1"], "--push"),
+                                         (["--scenario", "push", "--push", "80"], "--push"),
+                                         (["--scenario", "push", "--push", "80@9"], "--push"),
+                                         (["--scenario", "friction", "--friction", "-1"], "--friction"),
+                                         (["--scenario", "legs", "--leg-scale", "2"], "--leg-scale"),
+                                         (["--scenario", "command", "--command", "1,2"], "--command"),
+                                         (["--episodes", "0"], "--episodes")])
+def test_bad_scenario_flags_name_the_flag(tmp_path, argv, named):
+    with pytest.raises(ConfigError, match=named):
+        cli.main(["evaluate", "--preset", "tiny", "--policy", "teacher", *argv, "--out", str(tmp_path)])
+    assert not (tmp_path / "eval").exists()
