@@ -424,6 +424,34 @@ def _batch_job(policy_factory, cases, env_cfg, start_jitter):
     return run_batch(policy_factory(), cases, env_cfg, start_jitter)
 
 
+def clip(policy_factory, command, *, seconds: float = 6.0, push: tuple[float, float, float] | None = None,
+         env_cfg: EnvConfig | None = None, every: int = 2) -> tuple[list[np.ndarray], dict]:
+    """Frames of one rendered episode (every ``every``-th control step) and what happened.
+
+    ``push``: (fx [N], fy [N], time [s]) for 0.1 s in the world frame. Returns (frames, {"fell", "fall_time",
+    "mean_speed", "distance"}); render with ``mediapy.show_video(frames, fps=50 / every)``.
+    """
+    env_cfg = dataclasses.replace(env_cfg or EnvConfig.default(), episode_seconds=seconds)
+    env = DigitEnv(env_cfg)
+    policy = policy_factory()
+    obs, _ = env.reset(options={"command": tuple(command)})
+    policy.reset([env])
+    x0, frames, fell, fall_time = env.data.qpos[:2].copy(), [], False, None
+    for k in range(env_cfg.max_steps):
+        if push is not None and k == int(round(push[2] / env_cfg.control_dt)):
+            env.push(push[:2], 0.1)
+        obs, _, term, _, info = env.step(policy.act([env], obs[None])[0])
+        if k % every == 0:
+            frames.append(env.render())
+        if term:
+            fell, fall_time = True, info["time"]
+            break
+    dist = float(np.linalg.norm(env.data.qpos[:2] - x0))
+    env.close()
+    return frames, {"fell": fell, "fall_time": fall_time, "distance": dist,
+                    "mean_speed": dist / ((k + 1) * env_cfg.control_dt)}
+
+
 # ---------------------------------------------------------------------------------------------------------------
 def teacher_factory():
     return TeacherPolicy()
