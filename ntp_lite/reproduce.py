@@ -31,7 +31,12 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, str, list[str]]]
                             "{retarget_video.dataset}", *common]),
         ("evaluate_teacher", "evaluate", ["--policy", "teacher", "--jobs", "2", *common]),
         ("evaluate_student", "evaluate", ["--policy", "{train.checkpoint}", "--jobs", "2", *common]),
+        *((f"scenario_{sc}_{who}", "evaluate", ["--policy", policy, "--scenario", sc, "--jobs", "2", *common])
+          for sc in SCENARIOS for who, policy in (("teacher", "teacher"), ("student", "{train.checkpoint}"))),
     ]
+
+
+SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  # beyond the protocol
 
 
 def missing_stages(plan) -> list[str]:
@@ -108,6 +113,7 @@ def write_report(out: Path, results: dict, preset: str) -> dict:
         if key in results and results[key].get(metric) is not None:
             v = results[key][metric]
             lines.append(f"| {label} | {paper} | {v:.4g} |" if isinstance(v, float) else f"| {label} | {paper} | {v} |")
+    lines += _scenario_table(results)
     figures = []
     fig_dir = out / "figures"
     if "train" in results and Path(results["train"].get("log", "")).is_file():
@@ -118,6 +124,24 @@ def write_report(out: Path, results: dict, preset: str) -> dict:
     lines += ["", *(f"![{Path(f).stem}]({Path(f).relative_to(out)})" for f in figures)]
     md = atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
     return {"report": str(md), "figures": figures}
+
+
+def _scenario_table(results: dict) -> list[str]:
+    """One row per scenario cell: tracking error [m] (95 % CI) and falls, teacher beside student."""
+    rows = []
+    for sc in SCENARIOS:
+        t, st = results.get(f"scenario_{sc}_teacher"), results.get(f"scenario_{sc}_student")
+        if not t or not st:
+            continue
+        for a, b in zip(t["cells"], st["cells"], strict=True):
+            rows.append(f"| {sc} | {a['cell']} | " + " | ".join(
+                f"{c['tracking_error_mean']:.3f} [{c['tracking_error_ci95'][0]:.3f}, {c['tracking_error_ci95'][1]:.3f}]"
+                f" · {c['falls']}/{c['episodes']} · vx {c['achieved_vx_mean']:+.2f}" for c in (a, b)) + " |")
+    if not rows:
+        return []
+    return ["", "## Scenarios (`python -m ntp_lite evaluate --scenario …`)", "",
+            "Tracking error [m] with its bootstrap 95 % CI · falls / episodes · achieved forward velocity [m/s].", "",
+            "| Scenario | Cell | Teacher | Student |", "|---|---|---|---|", *rows]
 
 
 def _plot_training(log_csv: Path, path: Path):

@@ -19,6 +19,10 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
         assert lo <= results[key]["tracking_error_mean"] <= hi
     md = (tmp_path / "run" / "results.md").read_text()
     assert "teacher tracking error" in md
+    for sc in reproduce.SCENARIOS:  # every scenario's cells, teacher beside student
+        assert f"| {sc} | " in md, sc
+        assert [c["cell"] for c in results[f"scenario_{sc}_teacher"]["cells"]] == [
+            c["cell"] for c in results[f"scenario_{sc}_student"]["cells"]]
     assert all((tmp_path / "run" / f).exists() or f.startswith("/") for f in report["figures"])
 
 
