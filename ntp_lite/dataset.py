@@ -29,7 +29,6 @@ status, length) in the shard manifest, so the counts survive resumes.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import math
@@ -44,64 +43,24 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ntp_lite.config import atomic_write_bytes, atomic_write_text, config_hash, to_dict
+from ntp_lite.layout import (  # noqa: F401  (re-exported)
+    ACTION_DIM,
+    ACTION_NAMES,
+    ACTION_SOURCES,
+    FPS,
+    JOINT_NAMES,
+    JOINT_ORDER_HASH,
+    OBS_DIM,
+    OBS_FIELDS,
+    OBS_NAMES,
+    TASKS,
+)
 
 # ----------------------------------------------------------------------------------------------------
 # Layout constants
 # ----------------------------------------------------------------------------------------------------
 
-OBS_DIM = 49
-ACTION_DIM = 20
-FPS = 50
-
-#: The 20 actuated joints in Agility LLAPI motor order (slots 4/5 and 10/11 are toe pitch/roll).
-JOINT_NAMES: tuple[str, ...] = (
-    "left_hip_roll",
-    "left_hip_yaw",
-    "left_hip_pitch",
-    "left_knee",
-    "left_toe_pitch",
-    "left_toe_roll",
-    "right_hip_roll",
-    "right_hip_yaw",
-    "right_hip_pitch",
-    "right_knee",
-    "right_toe_pitch",
-    "right_toe_roll",
-    "left_shoulder_roll",
-    "left_shoulder_pitch",
-    "left_shoulder_yaw",
-    "left_elbow",
-    "right_shoulder_roll",
-    "right_shoulder_pitch",
-    "right_shoulder_yaw",
-    "right_elbow",
-)
-
-#: Slices of ``observation.state``: command (vx [m/s], vy [m/s], yaw rate [rad/s]; heading frame), gyro (base
-#: angular velocity [rad/s], base frame), gravity (unit vector R_base^T (0, 0, -1)), joint_pos [rad] and
-#: joint_vel [rad/s] in motor-slot order.
-OBS_FIELDS: dict[str, slice] = {
-    "command": slice(0, 3),
-    "gyro": slice(3, 6),
-    "gravity": slice(6, 9),
-    "joint_pos": slice(9, 29),
-    "joint_vel": slice(29, 49),
-}
-
-OBS_NAMES: list[str] = (
-    ["cmd_vx", "cmd_vy", "cmd_yaw_rate"]
-    + [f"base_ang_vel_{a}" for a in "xyz"]
-    + [f"proj_gravity_{a}" for a in "xyz"]
-    + [f"pos_{j}" for j in JOINT_NAMES]
-    + [f"vel_{j}" for j in JOINT_NAMES]
-)
-ACTION_NAMES: list[str] = [f"target_{j}" for j in JOINT_NAMES]
-
-#: Source labels = LeRobot task strings; ``task_index`` is the position here. All rows are always written, in
-#: this order, so ``task_index`` means the same source in every kit dataset.
-TASKS: tuple[str, ...] = ("teacher", "model_based", "mocap", "synthetic", "video")
-#: Only these sources may carry actions (``has_action`` true).
-ACTION_SOURCES: tuple[str, ...] = ("teacher",)
+# the observation/action contract lives in ntp_lite.layout; these names are re-exported for dataset users
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 
 CODEBASE_VERSION = "v3.0"
@@ -117,7 +76,6 @@ TIMESTAMP_TOLERANCE_S = 1e-4
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 #: Quantiles use a strided subsample above this many frames (mean/std/min/max stay exact).
 QUANTILE_MAX_FRAMES = 1_000_000
-JOINT_ORDER_HASH = "sha256:" + hashlib.sha256(json.dumps(list(JOINT_NAMES)).encode()).hexdigest()
 
 _RUN_FILE = "meta/ntp_run.json"
 _SHARD_DIR = "meta/ntp_shards"

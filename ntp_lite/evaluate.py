@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 
 from ntp_lite.config import ConfigError, for_preset
-from ntp_lite.dataset import ACTION_DIM
+from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
 from ntp_lite.sim import DigitEnv, EnvConfig, yaw_of
 from ntp_lite.teacher import Teacher, TeacherConfig
@@ -363,8 +363,8 @@ def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, star
             d = e.data
             xy[b, k] = d.qpos[0:2]
             yaw[b, k] = yaw_of(d.qpos[3:7])
-            qj[b, k] = obs[b, 9:29]
-            dqj[b, k] = obs[b, 29:49]
+            qj[b, k] = obs[b, OBS_FIELDS["joint_pos"]]
+            dqj[b, k] = obs[b, OBS_FIELDS["joint_vel"]]
             feet[b, k] = d.site_xpos[idx.foot_sites]
             g = d.contact.geom[: d.ncon]
             touch = g[(g == idx.floor_geom).any(axis=1)].ravel()

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ntp_lite.robot import ACTUATED_JOINTS
+from ntp_lite.layout import joint
 
-LEFT_KNEE = ACTUATED_JOINTS.index("left_knee")
+LEFT_KNEE = joint("left_knee")
 
 
 def touchdowns(contact: np.ndarray, min_frames: int = 2) -> list[tuple[int, int, int]]:

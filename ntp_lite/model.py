@@ -34,9 +34,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ntp_lite.config import ConfigError
+from ntp_lite.layout import ACTION_DIM, OBS_DIM  # m, n
 
-OBS_DIM = 49  # m: observation size (SPEC §5); the dataset module defines the same numbers
-ACTION_DIM = 20  # n: action size
 TOKEN_LAYOUTS = ("concat", "separate")
 ALIGNMENTS = ("aligned", "nonaligned")
 LOSSES = ("state_action", "action_only")

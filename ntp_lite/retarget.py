@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ntp_lite.config import ConfigError, atomic_write_text, config_hash, for_preset, to_dict
+from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import DEEPMIMIC_CLIPS, KP, MotionClip, MotionError, repair_lr_swaps, resample
 from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
 
@@ -738,7 +739,7 @@ class Retargeter:
         out = dict(ft, rv=rv, rc=rc, cost=float(ft["cost"].sum() + (rv**2).sum() + (rc**2).sum()))
         if not jac:
             return out
-        dv = np.concatenate([np.full((T, 20), wv), wl * act * np.sign(va)], axis=1)
+        dv = np.concatenate([np.full((T, ACTION_DIM), wv), wl * act * np.sign(va)], axis=1)
         A0 = np.zeros((n, 56, 52))
         A1 = np.zeros((n, 56, 52))
         if n > 0:
@@ -1044,8 +1045,9 @@ def observations(rt: Retargeter, Q: np.ndarray, V: np.ndarray, window_s: float =
     ``window_s`` (about one stride); gyro: base angular velocity (base frame, = the angular part of the twist);
     projected gravity R_base^T (0, 0, -1); joint positions and velocities (motor-slot order).
     """
+    from ntp_lite.layout import make_observation
     from ntp_lite.motion import quat_wxyz_to_mat
-    from ntp_lite.sim import make_observation, projected_gravity, yaw_of
+    from ntp_lite.sim import projected_gravity, yaw_of
 
     quat = _quat_xyzw_to_wxyz(Q[:, 3:7])
     R = quat_wxyz_to_mat(quat)
@@ -1257,7 +1259,7 @@ def make_episode_from(
     }
     ep = Episode(
         obs=obs,
-        action=np.zeros((T, 20), np.float32),
+        action=np.zeros((T, ACTION_DIM), np.float32),
         has_action=np.zeros(T, bool),
         task=task_of(source),
         meta=meta,

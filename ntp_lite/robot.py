@@ -21,19 +21,11 @@ import mujoco
 import numpy as np
 
 from ntp_lite.config import ConfigError, atomic_write_text
+from ntp_lite.layout import ARM_JOINTS, JOINT_NAMES, LEG_ACTUATED, SIDES  # noqa: F401
 
-SIDES = ("left", "right")
 LEG_JOINTS = ("hip_roll", "hip_yaw", "hip_pitch", "knee", "tarsus", "toe_pitch", "toe_roll")
-ARM_JOINTS = ("shoulder_roll", "shoulder_pitch", "shoulder_yaw", "elbow")
-LEG_ACTUATED = ("hip_roll", "hip_yaw", "hip_pitch", "knee", "toe_pitch", "toe_roll")
-
-#: The 20 actuated joints in Agility motor-slot order (§2.2): action, ctrl and observation order.
-ACTUATED_JOINTS: tuple[str, ...] = (
-    *(f"left_{j}" for j in LEG_ACTUATED),
-    *(f"right_{j}" for j in LEG_ACTUATED),
-    *(f"left_{j}" for j in ARM_JOINTS),
-    *(f"right_{j}" for j in ARM_JOINTS),
-)
+#: The 20 actuated joints in Agility motor-slot order: action, ctrl and observation order (``ntp_lite.layout``).
+ACTUATED_JOINTS: tuple[str, ...] = JOINT_NAMES
 TARSUS_JOINTS = ("left_tarsus", "right_tarsus")
 FOOT_SITES = ("left_foot_mid", "right_foot_mid")
 HAND_SITES = ("left_hand", "right_hand")

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ntp_lite.config import ConfigError, config_hash, for_preset, to_dict
-from ntp_lite.dataset import ACTION_DIM, Episode, generate, open_dataset
+from ntp_lite.dataset import Episode, generate, open_dataset
+from ntp_lite.layout import ACTION_DIM
 from ntp_lite.robot import RobotConfig
 from ntp_lite.sim import DigitEnv, EnvConfig
 from ntp_lite.teacher import Teacher, TeacherConfig

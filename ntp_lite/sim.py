@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from ntp_lite.config import ConfigError
-from ntp_lite.dataset import ACTION_DIM, OBS_DIM
+from ntp_lite.layout import ACTION_DIM, OBS_DIM, OBS_FIELDS, make_observation
 from ntp_lite.robot import Indices, RobotConfig, build_model
 
 
@@ -89,12 +89,6 @@ def yaw_of(quat_wxyz: np.ndarray) -> np.ndarray:
     """Heading (yaw) of a quaternion (w, x, y, z) [rad]."""
     w, x, y, z = np.moveaxis(np.asarray(quat_wxyz, float), -1, 0)
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-def make_observation(command, gyro, gravity, joint_pos, joint_vel) -> np.ndarray:
-    """Pack SPEC §5's observation; every argument may carry leading batch/time dims. Returns float32 (..., 49)."""
-    return np.concatenate([np.asarray(a, np.float64) for a in (command, gyro, gravity, joint_pos, joint_vel)],
-                          axis=-1).astype(np.float32)
 
 
 class DigitEnv(gym.Env):
@@ -246,7 +240,7 @@ def stand(env: DigitEnv, seconds: float = 5.0) -> StandResult:
         obs, _, fell, _, info = env.step(target)
         t.append(info["time"])
         z.append(info["base_pos"][2])
-        tilt.append(float(np.arccos(np.clip(-obs[8], -1.0, 1.0))))
+        tilt.append(float(np.arccos(np.clip(-obs[OBS_FIELDS["gravity"]][2], -1.0, 1.0))))
         if fell:
             break
     return StandResult(np.array(t), np.array(z), np.array(tilt), start, bool(fell))

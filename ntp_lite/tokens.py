@@ -28,7 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ntp_lite.dataset import TASKS, Episode, compute_stats
+from ntp_lite.dataset import Episode, compute_stats
+from ntp_lite.layout import ACTION_DIM, OBS_FIELDS, TASKS
 from ntp_lite.model import ModelConfig, ModelError
 
 STD_FLOOR = 1e-2  # a feature constant in the training data (e.g. a lateral command of 0) is not blown up
@@ -248,8 +249,8 @@ def toy_gait_episodes(n: int, T: int = 120, seed: int = 0, with_actions: bool = 
     ``with_actions=False`` gives action-free episodes (task ``mocap``, action zeros, ``has_action`` False)."""
     rng = np.random.default_rng(seed)
     task = task or ("teacher" if with_actions else "mocap")
-    amp = rng.uniform(0.1, 0.5, 20)
-    offset = rng.uniform(-np.pi, np.pi, 20)
+    amp = rng.uniform(0.1, 0.5, ACTION_DIM)
+    offset = rng.uniform(-np.pi, np.pi, ACTION_DIM)
     episodes = []
     dt = 0.02
     for i in range(n):
@@ -262,10 +263,10 @@ def toy_gait_episodes(n: int, T: int = 120, seed: int = 0, with_actions: bool = 
         obs[:, 0], obs[:, 2] = vx, yaw
         obs[:, 3:6] = 0.05 * np.stack([np.sin(phi[:T]), np.cos(phi[:T]), np.full(T, yaw)], 1)
         obs[:, 8] = -1.0
-        obs[:, 9:29], obs[:, 29:49] = q[:T], qd[:T]
+        obs[:, OBS_FIELDS["joint_pos"]], obs[:, OBS_FIELDS["joint_vel"]] = q[:T], qd[:T]
         obs += rng.normal(0, 1e-3, obs.shape).astype(np.float32)
         ahead = amp * vx * np.sin(phi[:T, None] + omega * dt / 4 + offset) + 0.1 * yaw
-        action = ahead.astype(np.float32) if with_actions else np.zeros((T, 20), np.float32)
+        action = ahead.astype(np.float32) if with_actions else np.zeros((T, ACTION_DIM), np.float32)
         episodes.append(Episode(obs, action, np.full(T, with_actions), task, {"seed": int(seed * 1000 + i)}))
     return episodes
 
