@@ -262,6 +262,28 @@ class StudentPolicy:
         return pred[:, -2, m:]  # output of the appended observation token
 
 
+def open_loop_errors(policy: StudentPolicy, obs: np.ndarray, actions: np.ndarray, feed: str = "own") -> np.ndarray:
+    """(T,) RMS action error [rad] per step of a student replaying a recorded episode's observations.
+
+    ``feed="own"``: the previous-action token is the student's own last action, as in closed loop, so its errors
+    feed back into its inputs; ``feed="recorded"``: it is the recorded action (teacher forcing), as in training.
+    The gap between the two curves is how much the student's errors compound through its action tokens alone
+    (the states stay the recorded ones).
+    """
+    if feed not in ("own", "recorded"):
+        raise ModelError(f"open_loop_errors: feed must be 'own' or 'recorded', got {feed!r}")
+    obs, actions = np.asarray(obs, np.float32), np.asarray(actions, np.float32)
+    policy.reset(1)
+    err = np.empty(len(obs))
+    for t in range(len(obs)):
+        a = policy.act(obs[t:t + 1])[0]
+        err[t] = float(np.sqrt(np.mean((a - actions[t]) ** 2)))
+        if feed == "recorded":
+            rec = torch.as_tensor(actions[t:t + 1], device=policy.device)
+            policy.last_action = (rec - policy._a_mean) / policy._a_std
+    return err
+
+
 # --- the shipped default student ---------------------------------------------------------------------------------
 SHIP_LIMIT_BYTES = 10 * 2**20
 

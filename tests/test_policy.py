@@ -189,3 +189,30 @@ def test_ship_refuses_bad_input_and_keeps_what_was_shipped(tmp_path, normalizer,
     with pytest.raises(CheckpointError, match="eval.txt.*tracking_error_mean"):
         shipped_here.ship(good, ev)
     assert shipped_here.PRETRAINED_WEIGHTS.read_bytes() == before
+
+
+def test_open_loop_errors_feed_own_or_recorded_actions(normalizer):
+    from ntp_lite.policy import open_loop_errors
+
+    model = _model()
+    ep = toy_gait_episodes(1, 40, seed=3)[0]
+    policy = StudentPolicy(model, normalizer)
+    own = open_loop_errors(policy, ep.obs, ep.action, "own")
+    rec = open_loop_errors(policy, ep.obs, ep.action, "recorded")
+    assert own.shape == rec.shape == (40,) and own[0] == rec[0]  # no previous action yet: the same first step
+    assert not np.allclose(own[1:], rec[1:])  # then the contexts differ
+    # "recorded" is teacher forcing: the model's output on the recorded history, step by step
+    K, m = model.cfg.context, model.cfg.obs_dim
+    for t in (1, 5, K + 3):
+        w = min(t + 1, K)
+        o = torch.from_numpy(normalizer.norm_obs(ep.obs[t + 1 - w:t + 1])[None])
+        prev = np.concatenate([np.zeros((1, 20), np.float32), ep.action[:t]])[t + 1 - w:t + 1]
+        has = torch.ones(1, w, dtype=torch.bool)
+        if t + 1 - w == 0:
+            has[:, 0] = False
+        with torch.no_grad():
+            pred, _ = model(o, torch.from_numpy(normalizer.norm_action(prev)[None].astype(np.float32)), has)
+        a = normalizer.denorm_action(pred[0, -1, m:].numpy())
+        assert rec[t] == pytest.approx(float(np.sqrt(np.mean((a - ep.action[t]) ** 2))), abs=1e-5)
+    with pytest.raises(ModelError, match="feed"):
+        open_loop_errors(policy, ep.obs, ep.action, "teacher")
