@@ -51,7 +51,12 @@ _EXPORTS.update({"ModelConfig": "ntp_lite.model", "NTPTransformer": "ntp_lite.mo
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 
+_SUBMODULES = ("suite",)  # ``ntp_lite.suite.load(...)`` without importing dm_control at ``import ntp_lite``
+
+
 def __getattr__(name: str):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"ntp_lite.{name}")
     if name in _EXPORTS:
         value = getattr(importlib.import_module(_EXPORTS[name]), name)
         globals()[name] = value

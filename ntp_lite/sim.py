@@ -91,6 +91,32 @@ def yaw_of(quat_wxyz: np.ndarray) -> np.ndarray:
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+# the env's semantics as functions of the MuJoCo state, shared with the dm_control face (``ntp_lite.suite``)
+def observe(data: mujoco.MjData, idx: Indices, command) -> np.ndarray:
+    """The observation (``ntp_lite.layout``) of the state in ``data`` under the filtered ``command``."""
+    return make_observation(command, data.qvel[3:6], projected_gravity(data.qpos[3:7]), data.qpos[idx.act_qpos],
+                            data.qvel[idx.act_dof])
+
+
+def fallen(data: mujoco.MjData, config: EnvConfig) -> bool:
+    """Base below ``fall_height`` or torso tilted beyond ``max_tilt``."""
+    g = projected_gravity(data.qpos[3:7])
+    tilt = np.arccos(np.clip(-g[2], -1.0, 1.0))
+    return bool(data.qpos[2] < config.fall_height or tilt > config.max_tilt)
+
+
+def state_ok(data: mujoco.MjData) -> bool:
+    """No NaN/inf and no MuJoCo bad-qpos/qvel/qacc warning: the simulation has not diverged."""
+    warn = any(data.warning[w].number > 0 for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+                                                    mujoco.mjtWarning.mjWARN_BADQVEL))
+    return not warn and bool(np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)))
+
+
+def filter_alpha(config: EnvConfig) -> float:
+    """Per-step gain of the command low-pass: c ← c + α·(c_raw − c), α = 1 − exp(−dt/τ) (1 without a filter)."""
+    return 1.0 - np.exp(-config.control_dt / config.command_tau) if config.command_tau > 0 else 1.0
+
+
 class DigitEnv(gym.Env):
     """Digit-like humanoid on flat ground (see module docstring)."""
 
@@ -109,8 +135,7 @@ class DigitEnv(gym.Env):
         self.action_space = gym.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
         self._renderer = None
-        self._alpha = (1.0 - np.exp(-self.config.control_dt / self.config.command_tau)
-                       if self.config.command_tau > 0 else 1.0)
+        self._alpha = filter_alpha(self.config)
         self.command = np.zeros(3)
         self.command_raw = np.zeros(3)
         self.steps = 0
@@ -187,20 +212,13 @@ class DigitEnv(gym.Env):
 
     # -- internals -------------------------------------------------------------------------------------------------
     def _state_ok(self) -> bool:
-        warn = any(self.data.warning[w].number > 0 for w in (mujoco.mjtWarning.mjWARN_BADQACC,
-                                                               mujoco.mjtWarning.mjWARN_BADQPOS,
-                                                               mujoco.mjtWarning.mjWARN_BADQVEL))
-        return not warn and bool(np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel)))
+        return state_ok(self.data)
 
     def _fallen(self) -> bool:
-        g = projected_gravity(self.data.qpos[3:7])
-        tilt = np.arccos(np.clip(-g[2], -1.0, 1.0))
-        return bool(self.data.qpos[2] < self.config.fall_height or tilt > self.config.max_tilt)
+        return fallen(self.data, self.config)
 
     def _obs(self) -> np.ndarray:
-        d = self.data
-        return make_observation(self.command, d.qvel[3:6], projected_gravity(d.qpos[3:7]),
-                                d.qpos[self.idx.act_qpos], d.qvel[self.idx.act_dof])
+        return observe(self.data, self.idx, self.command)
 
     def _info(self, fell: bool, diverged: bool) -> dict:
         d = self.data

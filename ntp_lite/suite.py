@@ -1,0 +1,121 @@
+"""A dm_control face for the Digit-like robot: ``ntp_lite.suite.load("walk", command=…)``.
+
+It returns a ``dm_control.rl.control.Environment`` over the same compiled model and with the same semantics as the
+Gymnasium env ``ntp_lite/Digit-v0`` (``ntp_lite.sim.DigitEnv``): the reset to the ``stand`` keyframe, the 49-d
+observation (``ntp_lite.layout``) under ``"state"``, the 20 joint position targets as the action (clipped to the
+joint ranges), 20 physics steps of 1 ms per control step, the command's first-order low-pass, and the same fall
+test. A fall ends the episode with discount 0; the time limit (``episode_seconds``) ends it with discount 1, as
+dm_env expects of a truncation. The reward is 0: the kit imitates, it does not learn from reward.
+
+    env = ntp_lite.suite.load("walk", command=(0.5, 0.0, 0.2))
+    ts = env.reset()
+    ts = env.step(action)               # ts.observation["state"]: (49,) float32
+    pixels = env.physics.render(240, 320, camera_id="track")
+
+Pushes: ``env.task.push(force_xy, duration)`` applies a horizontal force on the torso from the next step on, for
+``duration`` rounded to whole control steps (DigitEnv counts physics steps; the two agree for multiples of 20 ms).
+"""
+
+from __future__ import annotations
+
+import collections
+
+import mujoco
+import numpy as np
+from dm_control.mujoco import Physics, wrapper
+from dm_control.rl import control
+from dm_env import specs
+
+from ntp_lite.layout import ACTION_DIM, OBS_DIM
+from ntp_lite.robot import Indices, build_model
+from ntp_lite.sim import EnvConfig, fallen, filter_alpha, observe, state_ok
+
+TASKS = ("walk",)
+
+
+class Walk(control.Task):
+    """Follow a (vx [m/s], vy [m/s], yaw rate [rad/s]) command; ``set_command`` changes it mid-episode."""
+
+    def __init__(self, config: EnvConfig, command=(0.0, 0.0, 0.0), command_settled: bool = False):
+        self.config = config
+        self.command_raw = self._check(command)
+        self.command_settled = command_settled
+        self.command = np.zeros(3)
+        self._alpha = filter_alpha(config)
+        self._push, self._push_steps = np.zeros(3), 0
+        self.idx: Indices | None = None
+
+    @staticmethod
+    def _check(command) -> np.ndarray:
+        c = np.asarray(command, float).reshape(-1)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"command: expected 3 finite numbers (vx, vy, yaw_rate), got {command!r}")
+        return c
+
+    def set_command(self, command) -> None:
+        self.command_raw = self._check(command)
+
+    def push(self, force_xy, duration: float) -> None:
+        self._push = np.array([force_xy[0], force_xy[1], 0.0])
+        self._push_steps = int(round(duration / self.config.control_dt))
+
+    # --- dm_control.rl.control.Task -----------------------------------------------------------------------------
+    def initialize_episode(self, physics: Physics) -> None:
+        model, data = physics.model.ptr, physics.data.ptr
+        self.idx = Indices.of(model)
+        mujoco.mj_resetDataKeyframe(model, data, self.idx.key_stand)
+        mujoco.mj_forward(model, data)
+        self.command = self.command_raw.copy() if self.command_settled else np.zeros(3)
+        self._push, self._push_steps = np.zeros(3), 0
+
+    def action_spec(self, physics: Physics) -> specs.BoundedArray:
+        lo, hi = self._ranges(physics)
+        return specs.BoundedArray((ACTION_DIM,), np.float64, lo, hi, name="joint_position_targets")
+
+    def _ranges(self, physics: Physics):
+        model = physics.model.ptr
+        idx = self.idx or Indices.of(model)
+        jnt = [model.jnt_qposadr.tolist().index(a) for a in idx.act_qpos]
+        return model.jnt_range[jnt, 0].copy(), model.jnt_range[jnt, 1].copy()
+
+    def before_step(self, action, physics: Physics) -> None:
+        lo, hi = self._ranges(physics)
+        a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), lo, hi)
+        data = physics.data.ptr
+        data.ctrl[:] = a if np.all(np.isfinite(a)) else data.ctrl
+        self.command = self.command + self._alpha * (self.command_raw - self.command)
+        if self._push_steps > 0:
+            data.xfrc_applied[self.idx.torso, :3] = self._push
+            self._push_steps -= 1
+        else:
+            data.xfrc_applied[self.idx.torso, :3] = 0.0
+
+    def get_observation(self, physics: Physics) -> collections.OrderedDict:
+        return collections.OrderedDict(state=observe(physics.data.ptr, self.idx, self.command))
+
+    def observation_spec(self, physics: Physics) -> collections.OrderedDict:
+        return collections.OrderedDict(state=specs.Array((OBS_DIM,), np.float32, name="state"))
+
+    def get_reward(self, physics: Physics) -> float:
+        return 0.0
+
+    def get_termination(self, physics: Physics):
+        data = physics.data.ptr
+        if not state_ok(data) or fallen(data, self.config):
+            return 0.0
+        return None
+
+
+def load(task: str = "walk", *, command=(0.0, 0.0, 0.0), config: EnvConfig | None = None,
+         command_settled: bool = False) -> control.Environment:
+    """A ``dm_control.rl.control.Environment`` for ``task`` (module docstring)."""
+    if task not in TASKS:
+        raise ValueError(f"task: unknown task {task!r}; expected one of {TASKS}")
+    config = config or EnvConfig.default()
+    physics = Physics.from_model(wrapper.MjModel(build_model(config.robot)))
+    return control.Environment(physics, Walk(config, command, command_settled),
+                               time_limit=config.episode_seconds - 1e-9, n_sub_steps=config.substeps,
+                               legacy_step=False)
+
+
+__all__ = ["load", "Walk", "TASKS"]
