@@ -1318,7 +1318,10 @@ def run(
     n = 1 if run_cfg.source in ("bvh", "amass", "phalp") else run_cfg.clips
     if run_cfg.source == "deepmimic":  # two distinct clips (walk, run), independent of the seed
         n = min(n, len(DEEPMIMIC_CLIPS))
-    h = config_hash(run_cfg, {"seed": seed, "path": str(path)})
+    # the output folder and the stored config never hold ``jobs``: any number of workers writes the same bytes,
+    # so a run with other ``jobs`` resumes this one
+    key = dataclasses.replace(run_cfg, jobs=1)
+    h = config_hash(key, {"seed": seed, "path": str(path)})
     root = out / "retarget" / f"{run_cfg.source}-{h}"
     log_dir = root / "meta" / "ntp_retarget"
     job = _ClipJob(dataclasses.replace(run_cfg, clips=n), log_dir, path, trusted, seed)
@@ -1328,7 +1331,7 @@ def run(
         job,
         n,
         seed=seed,
-        config={"retarget_run": to_dict(run_cfg), "path": str(path)},
+        config={"retarget_run": to_dict(key), "path": str(path)},
         shard_size=run_cfg.shard_size,
         jobs=run_cfg.jobs,
         progress=progress,
@@ -1337,7 +1340,8 @@ def run(
     recs = [json.loads(p.read_text()) for p in sorted(log_dir.glob("clip-*.json"))]
     wanted = {int(r["seed"]) for r in res.records}
     recs = [r for r in recs if int(r["seed"]) in wanted] if wanted else recs
-    return summarize(recs, root, wall)
+    return {**summarize(recs, root, wall), "shards_done": len(res.shards_done),
+            "shards_skipped": len(res.shards_skipped)}
 
 
 def summarize(recs: list[dict], root: Path | str, wall_s: float | None = None) -> dict:

@@ -291,3 +291,17 @@ def test_render_trajectory(walk_result):
     assert frames.shape == (5, 48, 64, 3) and frames.dtype == np.uint8 and frames.std() > 1
     with pytest.raises(R.RetargetError, match="qpos_seq"):
         R.render_trajectory(build_model(), res.q[:, :5])
+
+
+def test_retarget_jobs_2_resumes_a_jobs_1_run(tmp_path, capsys):
+    from ntp_lite import cli as _cli
+
+    argv = ["retarget", "--preset", "tiny", "--source", "synthetic", "--clips", "2", "--out", str(tmp_path)]
+    _cli.main([*argv, "--jobs", "1"])
+    first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    files = {p: p.read_bytes() for p in Path(first["dataset"]).rglob("*.parquet")}
+    _cli.main([*argv, "--jobs", "2"])
+    second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert second["dataset"] == first["dataset"]  # the same folder: jobs is not part of the config
+    assert second["shards_done"] == 0 and second["shards_skipped"] == first["shards_done"] >= 1
+    assert {p: p.read_bytes() for p in files} == files
