@@ -12,6 +12,8 @@ import importlib
 import json
 import sys
 
+from ntp_lite.config import NtpLiteError
+
 # stage name -> (module, one-line help). Order is the pipeline order.
 STAGES: dict[str, tuple[str, str]] = {
     "robot": ("ntp_lite.robot", "build the Digit-like MJCF and print its key numbers"),
@@ -69,9 +71,7 @@ def console(argv: list[str] | None = None) -> int:
     """``python -m ntp_lite``: ``main`` with the kit's bad-input errors as one line on stderr and exit status 2."""
     try:
         return main(argv)
-    except ValueError as e:  # ConfigError, DatasetError, CheckpointError, ...: the message names the flag/field/file
-        if not type(e).__module__.startswith("ntp_lite"):
-            raise
+    except NtpLiteError as e:  # ConfigError, DatasetError, CheckpointError, ...: the message names the flag/field/file
         print(f"ntp_lite: error: {e}", file=sys.stderr)
         return 2
 

@@ -21,7 +21,12 @@ TINY_ENV = "NTP_LITE_TINY"
 C = TypeVar("C")
 
 
-class ConfigError(ValueError):
+class NtpLiteError(Exception):
+    """Base of every error the kit raises on purpose. Its message names the file, field or flag at fault, so the
+    CLI prints it as one line (``ntp_lite.cli.console``) instead of a traceback."""
+
+
+class ConfigError(NtpLiteError, ValueError):
     """A configuration value is invalid; the message names the field, what came and what was expected."""
 
 

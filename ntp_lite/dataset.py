@@ -42,7 +42,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ntp_lite.config import atomic_write_bytes, atomic_write_text, config_hash, to_dict
+from ntp_lite.config import NtpLiteError, atomic_write_bytes, atomic_write_text, config_hash, to_dict
 from ntp_lite.layout import (  # noqa: F401  (re-exported)
     ACTION_DIM,
     ACTION_NAMES,
@@ -164,7 +164,7 @@ def _kit_version() -> str:
 # ----------------------------------------------------------------------------------------------------
 
 
-class DatasetError(ValueError):
+class DatasetError(NtpLiteError, ValueError):
     """A dataset file or an episode is malformed. ``path`` and ``field`` say where; the message says what."""
 
     def __init__(self, path: str | Path, field: str, message: str):

@@ -33,7 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ntp_lite.config import ConfigError
+from ntp_lite.config import ConfigError, NtpLiteError
 from ntp_lite.layout import ACTION_DIM, OBS_DIM  # m, n
 
 TOKEN_LAYOUTS = ("concat", "separate")
@@ -44,7 +44,7 @@ SIZES: dict[str, tuple[int, int, int]] = {"small": (144, 3, 4), "medium": (192, 
 PAPER_PARAMS = {"small": "1M", "medium": "2M", "large": "8M"}
 
 
-class ModelError(ValueError):
+class ModelError(NtpLiteError, ValueError):
     """Model inputs do not fit the model (wrong dimensions, wrong checkpoint); the message says what and where."""
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError
+from ntp_lite.config import ConfigError, NtpLiteError
 
 #: Canonical keypoints (§1.1). Hips are hip joint centres.
 KEYPOINTS: tuple[str, ...] = (
@@ -58,7 +58,7 @@ GRAVITY = 9.81
 LOADER_VERSION = 1
 
 
-class MotionError(ValueError):
+class MotionError(NtpLiteError, ValueError):
     """A motion file (or clip) is malformed: names the file, the field and what is wrong."""
 
     def __init__(self, path, field: str, message: str):

@@ -18,8 +18,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from ntp_lite.config import NtpLiteError
 
-class PinocchioLoadError(RuntimeError):
+
+class PinocchioLoadError(NtpLiteError, RuntimeError):
     """The MJCF could not be loaded in Pinocchio, or the result does not match MuJoCo's model of it."""
 
 

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ntp_lite.config import NtpLiteError
 from ntp_lite.model import KVCache, ModelConfig, ModelError, NTPTransformer
 from ntp_lite.tokens import Normalizer
 
@@ -47,7 +48,7 @@ PRETRAINED_RECORD = PRETRAINED_WEIGHTS.with_suffix(".json")
 CHECKPOINT_META_KEY = "ntp_lite"  # the one safetensors metadata entry: JSON with config, stats, step, hash
 
 
-class CheckpointError(ValueError):
+class CheckpointError(NtpLiteError, ValueError):
     """A checkpoint is missing, foreign or incomplete; the message names the file and the field."""
 
 

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, atomic_write_text, config_hash, for_preset, to_dict
+from ntp_lite.config import ConfigError, NtpLiteError, atomic_write_text, config_hash, for_preset, to_dict
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import DEEPMIMIC_CLIPS, KP, MotionClip, MotionError, repair_lr_swaps, resample
 from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
@@ -80,7 +80,7 @@ _DIGIT_FOREARM = 0.353
 _FOOT_CORNERS = np.array([[sx * 0.1175 - 0.0016, sy * 0.040, -0.066] for sx in (-1, 1) for sy in (-1, 1)])
 
 
-class RetargetError(RuntimeError):
+class RetargetError(NtpLiteError, RuntimeError):
     """Retargeting failed for a clip (unreachable targets, no valid frames); names the clip and the reason."""
 
 

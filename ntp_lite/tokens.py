@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ntp_lite.config import NtpLiteError
 from ntp_lite.dataset import Episode, compute_stats
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS, TASKS
 from ntp_lite.model import ModelConfig, ModelError
@@ -35,7 +36,7 @@ from ntp_lite.model import ModelConfig, ModelError
 STD_FLOOR = 1e-2  # a feature constant in the training data (e.g. a lateral command of 0) is not blown up
 
 
-class TokenError(ValueError):
+class TokenError(NtpLiteError, ValueError):
     """Episodes or statistics do not fit the token layout; the message names the episode/field."""
 
 

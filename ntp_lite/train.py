@@ -34,6 +34,7 @@ import torch
 
 from ntp_lite.config import (
     ConfigError,
+    NtpLiteError,
     atomic_write_bytes,
     atomic_write_text,
     config_hash,
@@ -50,7 +51,7 @@ LOG_FIELDS = ("step", "stage", "lr", "train_loss", "val_prediction_error", "val_
               "samples_per_second", "elapsed_s")
 
 
-class TrainError(ValueError):
+class TrainError(NtpLiteError, ValueError):
     """Training data or a checkpoint do not fit the run; the message names the file and the field."""
 
 

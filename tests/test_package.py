@@ -110,3 +110,23 @@ def test_front_matter_errors_name_the_file(tmp_path):
     bad.write_text("no front matter here\n")
     with pytest.raises(ValueError, match="bad.md"):
         front_matter(bad)
+
+
+def test_every_kit_error_shares_one_base():
+    import importlib
+    import inspect
+    import pkgutil
+
+    import ntp_lite
+    from ntp_lite.config import NtpLiteError
+
+    errors = []
+    for mod in pkgutil.iter_modules(ntp_lite.__path__):
+        if mod.name in ("suite", "__main__"):
+            continue
+        m = importlib.import_module(f"ntp_lite.{mod.name}")
+        errors += [c for _, c in inspect.getmembers(m, inspect.isclass)
+                   if issubclass(c, Exception) and c.__module__ == m.__name__]
+    assert len(errors) >= 9, errors
+    stray = [c.__name__ for c in errors if not issubclass(c, NtpLiteError) and c.__name__ != "StageNotBuilt"]
+    assert not stray, f"kit errors without the NtpLiteError base: {stray}"
