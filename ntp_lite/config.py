@@ -30,6 +30,23 @@ class ConfigError(NtpLiteError, ValueError):
     """A configuration value is invalid; the message names the field, what came and what was expected."""
 
 
+class Presets:
+    """Mixin for config dataclasses: each of ``tiny()``, ``default()`` and ``paper()`` is the class's field defaults
+    unless the class overrides it (``for_preset`` picks one by name)."""
+
+    @classmethod
+    def default(cls):
+        return cls()
+
+    @classmethod
+    def tiny(cls):
+        return cls()
+
+    @classmethod
+    def paper(cls):
+        return cls()
+
+
 def tiny_mode() -> bool:
     """True when ``NTP_LITE_TINY`` is set to a true value. The only reader of that variable."""
     return os.environ.get(TINY_ENV, "").strip().lower() in ("1", "true", "yes", "on")

@@ -19,7 +19,7 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ntp_lite.config import ConfigError, config_hash, to_dict
+from ntp_lite.config import ConfigError, Presets, config_hash, to_dict
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
@@ -33,7 +33,7 @@ def _student_rollouts() -> RolloutConfig:
 
 
 @dataclass(frozen=True)
-class DaggerConfig:
+class DaggerConfig(Presets):
     rounds: int = 1  # student-rollout rounds after the first training run
     episodes: int = 200  # student episodes per round
     trim_before_fall: float = 0.5  # seconds dropped before a fall [s]
@@ -47,14 +47,6 @@ class DaggerConfig:
         if not (0 <= self.trim_before_fall < self.rollout.env.episode_seconds):
             raise ConfigError(f"DaggerConfig.trim_before_fall: {self.trim_before_fall!r} s; expected [0, "
                               f"{self.rollout.env.episode_seconds})")
-
-    @classmethod
-    def default(cls) -> DaggerConfig:
-        return cls()
-
-    @classmethod
-    def paper(cls) -> DaggerConfig:
-        return cls()
 
     @classmethod
     def tiny(cls) -> DaggerConfig:

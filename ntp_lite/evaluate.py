@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 import pandas as pd
 
-from ntp_lite.config import ConfigError, for_preset
+from ntp_lite.config import ConfigError, Presets, for_preset
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
 from ntp_lite.sim import DigitEnv, EnvConfig, yaw_of
@@ -41,7 +41,7 @@ from ntp_lite.teacher import Teacher, TeacherConfig
 
 
 @dataclass(frozen=True)
-class EvalConfig:
+class EvalConfig(Presets):
     episodes: int = 245  # protocol episodes
     seconds: float = 10.0
     heading_velocity: tuple[float, float] = (0.35, 0.70)  # [m/s]
@@ -78,18 +78,10 @@ class EvalConfig:
             raise ConfigError(f"EvalConfig.frictions/payloads: {self.frictions!r}, {self.payloads!r}; expected >= 0")
 
     @classmethod
-    def default(cls) -> EvalConfig:
-        return cls()
-
-    @classmethod
     def tiny(cls) -> EvalConfig:
         return cls(episodes=4, seconds=2.0, bootstrap=200, batch=2, repeats=1, push_time=1.0,
                    yaw_rates=(0.0, 0.4), push_forces=(80.0,), push_directions=(90.0,), frictions=(0.3,),
                    payloads=(10.0,), leg_scales=(1.1,), unseen_commands=((-0.5, 0.0, 0.0),))
-
-    @classmethod
-    def paper(cls) -> EvalConfig:
-        return cls()
 
 
 class BatchPolicy(Protocol):

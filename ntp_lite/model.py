@@ -33,7 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ntp_lite.config import ConfigError, NtpLiteError
+from ntp_lite.config import ConfigError, NtpLiteError, Presets
 from ntp_lite.layout import ACTION_DIM, OBS_DIM  # m, n
 
 TOKEN_LAYOUTS = ("concat", "separate")
@@ -49,7 +49,7 @@ class ModelError(NtpLiteError, ValueError):
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(Presets):
     """Architecture and modelling variant. Every field is part of the checkpoint."""
 
     obs_dim: int = OBS_DIM  # m
@@ -95,10 +95,6 @@ class ModelConfig:
         kit's data a K = 16 student fell in 81 / 245 protocol episodes, K = 32 in 7 / 245 (README, "Student").
         ``paper()`` keeps 16."""
         return cls(context=32)
-
-    @classmethod
-    def paper(cls) -> ModelConfig:
-        return cls()
 
     @classmethod
     def tiny(cls) -> ModelConfig:

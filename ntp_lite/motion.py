@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, NtpLiteError
+from ntp_lite.config import ConfigError, NtpLiteError, Presets
 
 #: Canonical keypoints (§1.1). Hips are hip joint centres.
 KEYPOINTS: tuple[str, ...] = (
@@ -476,7 +476,7 @@ GAIT_KINDS = ("forward", "turning", "backward", "side_step", "standing", "runnin
 
 
 @dataclass(frozen=True)
-class GaitConfig:
+class GaitConfig(Presets):
     """Synthetic gait generator settings (human_motion.md §4.1; magnitudes are kit choices).
 
     duration_s: clip length [s]; fps: native rate [Hz]; kinds/kind_weights: gait kinds and their sampling weights;
@@ -541,16 +541,8 @@ class GaitConfig:
             )
 
     @classmethod
-    def default(cls) -> GaitConfig:
-        return cls()
-
-    @classmethod
     def tiny(cls) -> GaitConfig:
         return cls(duration_s=3.0, fps=50.0)
-
-    @classmethod
-    def paper(cls) -> GaitConfig:
-        return cls()
 
 
 @dataclass(frozen=True)
@@ -1561,7 +1553,7 @@ def _gravity_align(pos, valid, path):
 # ---------------------------------------------------------------------------------------------------------------
 # Video-reconstruction noise emulator (§5)
 @dataclass(frozen=True)
-class VideoNoiseConfig:
+class VideoNoiseConfig(Presets):
     """Magnitudes of the emulated monocular-reconstruction errors (§5; kit choices, calibrate).
 
     fps_choices: output frame rates [Hz]; sigma_xy: image-plane joint noise [m]; depth_factor: depth-axis sigma
@@ -1618,18 +1610,6 @@ class VideoNoiseConfig:
             raise ConfigError(
                 f"VideoNoiseConfig.drop_rate/swap_rate: {self.drop_rate!r}/{self.swap_rate!r} too big"
             )
-
-    @classmethod
-    def default(cls) -> VideoNoiseConfig:
-        return cls()
-
-    @classmethod
-    def tiny(cls) -> VideoNoiseConfig:
-        return cls()
-
-    @classmethod
-    def paper(cls) -> VideoNoiseConfig:
-        return cls()
 
 
 def _ar_noise(rng, shape, rho, white_frac):

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, NtpLiteError, atomic_write_text, config_hash, for_preset, to_dict
+from ntp_lite.config import ConfigError, NtpLiteError, Presets, atomic_write_text, config_hash, for_preset, to_dict
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import DEEPMIMIC_CLIPS, KP, MotionClip, MotionError, repair_lr_swaps, resample
 from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
@@ -85,7 +85,7 @@ class RetargetError(NtpLiteError, RuntimeError):
 
 
 @dataclass(frozen=True)
-class RetargetConfig:
+class RetargetConfig(Presets):
     """Weights and solver settings (§6.2, §6.5; kit choices). Weights multiply squared residuals.
 
     w_points: weights of the 10 :data:`TRACKED` points; w_torso_yaw / w_torso_tilt: torso heading and upright;
@@ -153,14 +153,6 @@ class RetargetConfig:
             raise ConfigError(f"RetargetConfig.robust_loss: {self.robust_loss!r}; expected 'huber' or 'cauchy'")
         if not (0 < self.traj_rtol < 1):
             raise ConfigError(f"RetargetConfig.traj_rtol: {self.traj_rtol!r}; expected in (0, 1)")
-
-    @classmethod
-    def default(cls) -> RetargetConfig:
-        return cls()
-
-    @classmethod
-    def tiny(cls) -> RetargetConfig:
-        return cls()
 
     @classmethod
     def paper(cls) -> RetargetConfig:
@@ -1118,7 +1110,7 @@ def render_trajectory(
 # ---------------------------------------------------------------------------------------------------------------
 # Sources, filter, dataset
 @dataclass(frozen=True)
-class RetargetRunConfig:
+class RetargetRunConfig(Presets):
     """What ``retarget`` produces: source, clip count and length, sub-configs. ``jobs``: parallel workers."""
 
     source: str = "synthetic"
@@ -1141,10 +1133,6 @@ class RetargetRunConfig:
             raise ConfigError(
                 f"RetargetRunConfig.shard_size/jobs: {self.shard_size!r}/{self.jobs!r}; expected >= 1"
             )
-
-    @classmethod
-    def default(cls) -> RetargetRunConfig:
-        return cls()
 
     @classmethod
     def tiny(cls) -> RetargetRunConfig:

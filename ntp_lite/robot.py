@@ -20,7 +20,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ntp_lite.config import ConfigError, atomic_write_text
+from ntp_lite.config import ConfigError, Presets, atomic_write_text
 from ntp_lite.layout import ARM_JOINTS, JOINT_NAMES, LEG_ACTUATED, SIDES  # noqa: F401
 
 LEG_JOINTS = ("hip_roll", "hip_yaw", "hip_pitch", "knee", "tarsus", "toe_pitch", "toe_roll")
@@ -106,7 +106,7 @@ _CONTACT_FRICTION = (1.0, 0.005, 0.0001)
 
 
 @dataclass(frozen=True)
-class RobotConfig:
+class RobotConfig(Presets):
     """Options of the builder. Everything the later variants randomize is a field here.
 
     variant: only ``"default"`` (open-chain legs, springs welded, tarsus coupled) is built and validated.
@@ -147,18 +147,6 @@ class RobotConfig:
             raise ConfigError(f"RobotConfig.timestep: {self.timestep!r}; expected (0, 0.002] s")
         if self.iterations < 1:
             raise ConfigError(f"RobotConfig.iterations: {self.iterations!r}; expected >= 1")
-
-    @classmethod
-    def default(cls) -> RobotConfig:
-        return cls()
-
-    @classmethod
-    def tiny(cls) -> RobotConfig:
-        return cls()
-
-    @classmethod
-    def paper(cls) -> RobotConfig:
-        return cls()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -420,7 +408,6 @@ def run_cli(args) -> dict:
 
     write_config_json(out / "robot" / "config.json", robot=cfg)
     return {**summary(build_model(cfg)), "xml": str(xml)}
-
 
 
 # ----------------------------------------------------------------------------------------------------------

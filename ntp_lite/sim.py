@@ -27,13 +27,13 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ntp_lite.config import ConfigError
+from ntp_lite.config import ConfigError, Presets
 from ntp_lite.layout import ACTION_DIM, OBS_DIM, OBS_FIELDS, make_observation
 from ntp_lite.robot import Indices, RobotConfig, build_model
 
 
 @dataclass(frozen=True)
-class EnvConfig:
+class EnvConfig(Presets):
     """Environment settings. Times in seconds, angles in radians."""
 
     robot: RobotConfig = field(default_factory=RobotConfig)
@@ -66,16 +66,8 @@ class EnvConfig:
         return int(round(self.episode_seconds / self.control_dt))
 
     @classmethod
-    def default(cls) -> EnvConfig:
-        return cls()
-
-    @classmethod
     def tiny(cls) -> EnvConfig:
         return cls(episode_seconds=2.0)
-
-    @classmethod
-    def paper(cls) -> EnvConfig:
-        return cls()
 
 
 def projected_gravity(quat_wxyz: np.ndarray) -> np.ndarray:
@@ -229,7 +221,6 @@ class DigitEnv(gym.Env):
             "yaw": float(yaw_of(d.qpos[3:7])), "com": d.subtree_com[self.idx.torso].copy(),
             "command_raw": self.command_raw.copy(), "command": self.command.copy(),
         }
-
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from ntp_lite.config import ConfigError
+from ntp_lite.config import ConfigError, Presets
 from ntp_lite.robot import ACTUATED_JOINTS, LEG_ACTUATED, SERVO_GAINS, TARSUS_C0, Indices
 from ntp_lite.sim import yaw_of
 
@@ -38,7 +38,7 @@ G = 9.81
 
 
 @dataclass(frozen=True)
-class TeacherConfig:
+class TeacherConfig(Presets):
     """Controller parameters (teacher.md §4.2). Lengths [m], times [s], torques [N·m]."""
 
     step_period: float = 0.36  # T; a multiple of the 20 ms tick (teacher.md §3.1: 0.35 s ran as 0.36 s)
@@ -93,13 +93,6 @@ class TeacherConfig:
         lo, hi = self.step_y_range
         if not (0 < lo < hi):
             raise ConfigError(f"TeacherConfig.step_y_range: {self.step_y_range!r}; expected 0 < lo < hi")
-
-    @classmethod
-    def default(cls) -> TeacherConfig:
-        return cls()
-
-    tiny = default
-    paper = default
 
 
 class Teacher:

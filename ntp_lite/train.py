@@ -35,6 +35,7 @@ import torch
 from ntp_lite.config import (
     ConfigError,
     NtpLiteError,
+    Presets,
     atomic_write_bytes,
     atomic_write_text,
     config_hash,
@@ -56,7 +57,7 @@ class TrainError(NtpLiteError, ValueError):
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Presets):
     """Everything that determines a training run (the data aside). Stored beside every checkpoint."""
 
     model: ModelConfig = field(default_factory=ModelConfig.default)
@@ -110,10 +111,6 @@ class TrainConfig:
             raise ConfigError(f"TrainConfig.betas: expected two values in [0, 1), got {self.betas!r}")
         if self.device not in DEVICES:
             raise ConfigError(f"TrainConfig.device: unknown device {self.device!r}; expected one of {DEVICES}")
-
-    @classmethod
-    def default(cls) -> TrainConfig:
-        return cls()
 
     @classmethod
     def tiny(cls) -> TrainConfig:
