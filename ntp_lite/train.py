@@ -280,7 +280,7 @@ def save_checkpoint(workdir: Path, model: NTPTransformer, opt, normalizer: Norma
 
 # --- evaluation -----------------------------------------------------------------------------------------------
 @torch.no_grad()
-def evaluate(model: NTPTransformer, windows: EpisodeWindows, idx: np.ndarray, device, batch_size: int = 512
+def validation_error(model: NTPTransformer, windows: EpisodeWindows, idx: np.ndarray, device, batch_size: int = 512
              ) -> dict[str, float | None]:
     """The paper's prediction error on windows ``idx``: state MSE + action MSE (normalised units)."""
     was_training = model.training
@@ -482,7 +482,7 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
         bar.set_postfix(loss=f"{last_loss:.4f}", stage=stage)
         is_last = done == end
         if rank == 0 and (done % cfg.eval_interval == 0 or is_last) and len(val_idx):
-            val = evaluate(model, val_win, val_idx, device)
+            val = validation_error(model, val_win, val_idx, device)
         if rank == 0 and (done % cfg.log_interval == 0 or is_last):
             rows.append({"step": done, "stage": stage, "lr": f"{lr:.6g}", "train_loss": f"{last_loss:.6g}",
                          **{k: "" if v is None else f"{v:.6g}" for k, v in val.items()},
@@ -494,7 +494,7 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
     bar.close()
     done = end
     if start == end and rank == 0:  # nothing left to do: report the checkpoint as it is
-        val = evaluate(model, val_win, val_idx, device) if len(val_idx) else val
+        val = validation_error(model, val_win, val_idx, device) if len(val_idx) else val
     if world > 1:  # every process reports rank 0's validation numbers
         box = [val]
         torch.distributed.broadcast_object_list(box, src=0)
@@ -621,5 +621,5 @@ def run_cli(args) -> dict:
 
 
 __all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "train", "train_step", "make_optimizer",
-           "evaluate", "learning_rate", "split_episodes", "save_checkpoint", "load_model", "check_data_fits",
+           "validation_error", "learning_rate", "split_episodes", "save_checkpoint", "load_model", "check_data_fits",
            "masked_mse", "mask_token_summary"]

@@ -24,12 +24,12 @@ from ntp_lite.train import (
     TrainConfig,
     TrainError,
     check_data_fits,
-    evaluate,
     learning_rate,
     save_checkpoint,
     split_episodes,
     stage_bounds,
     train,
+    validation_error,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,7 +55,7 @@ def test_tiny_model_overfits_two_episodes(tmp_path):
     first = float(_log(tmp_path / "run")[0]["train_loss"])
     model, norm, _ = load_checkpoint(r.checkpoint)
     windows = EpisodeWindows(open_dataset(root).episodes, model.cfg, norm)
-    err = evaluate(model, windows, np.arange(len(windows)), "cpu")  # every window, eval mode
+    err = validation_error(model, windows, np.arange(len(windows)), "cpu")  # every window, eval mode
     mse = err["val_state_error"] + err["val_action_error"]
     print(f"overfit two episodes: first-step loss {first:.4f}, final batch loss {r.train_loss:.5f}, "
           f"state+action MSE over all windows {mse:.5f}")
