@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.ntp_lite-installed
 export PATH := $(abspath $(VENV))/bin:$(PATH)
 export MUJOCO_GL ?= egl
 
-.PHONY: venv reproduce test lint bench clean
+.PHONY: venv reproduce test lint bench book clean
 
 $(STAMP): environment/requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (set PYTHON=...)"; exit 1; }
@@ -30,10 +30,17 @@ test: $(STAMP)
 	NTP_LITE_TINY=1 $(PY) -m pytest -n 2 --dist loadfile --nbmake tests notebooks
 
 lint: $(STAMP)
-	$(PY) -m ruff check ntp_lite tests bench
+	$(PY) -m ruff check ntp_lite tests bench notebooks
 
 bench: $(STAMP)
 	$(PY) -m ntp_lite bench all
+
+## every notebook executed and rendered to HTML with its outputs under runs/book/ (BOOK_TINY=0: default preset)
+BOOK_TINY ?= 1
+book: $(STAMP)
+	mkdir -p runs/book
+	NTP_LITE_TINY=$(BOOK_TINY) $(PY) -m jupyter nbconvert --to html --execute --ExecutePreprocessor.timeout=3600 \
+		--output-dir runs/book notebooks/0*.ipynb
 
 clean:
 	rm -rf runs .pytest_cache
