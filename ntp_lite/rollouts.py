@@ -158,13 +158,12 @@ class RolloutConfig:
         return dataclasses.replace(base, source=source)
 
     # the recovery-data mix of the default and paper presets: per episode one noise level (a quarter of the
-    # episodes clean), one start (from rest, or after 1 s of stepping in place; a quarter from a pose perturbed by
-    # σ 0.03 rad per joint, which the teacher catches in 40 / 40 probes, against 31 / 40 at σ 0.05) and in a fifth
-    # of the episodes one 60 N push; see data_cards/teacher_rollouts.md
+    # episodes clean) and one start (from rest, or after 1 s of stepping in place); see data_cards/teacher_rollouts.md.
+    # Perturbed-pose starts and pushes are opt-in (perturbed_start_fraction, push_probability): adding a quarter of
+    # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (README, "Student")
     NOISE_MIX = (0.0, 0.01, 0.02, 0.03)
     WARMUP_MIX = (0.0, 1.0)
-    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX, perturbed_start_fraction=0.25,
-               start_perturbation=0.03, push_probability=0.2)
+    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX)
 
     @classmethod
     def default(cls) -> RolloutConfig:
