@@ -5,6 +5,7 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
 * ``teacher``: ``TeacherConfig`` overrides for the data, e.g. ``{"swing_feedback": 0, "step_hurry": 0}``;
 * ``episodes``, ``noise`` (per-episode σ levels [rad]), ``warmups`` (per-episode warm-ups [s]), ``seed``;
 * ``pushes`` (share of episodes with one 60 N push), ``perturbed_starts`` (share starting from a perturbed pose);
+* ``commands``: ``CommandRange`` overrides of the teacher's command distribution, e.g. ``{"std": [0.4, 0.1, 0.4]}``;
 * ``train``: ``TrainConfig`` overrides, e.g. ``{"steps": 8000, "action_input_noise": 0.3}``;
 * ``context``: the model's context K;
 * ``dagger``: ``{"rounds": N, "episodes": M}`` adds N DAgger rounds (``ntp_lite.dagger``, departs from the paper)
@@ -42,6 +43,7 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     cfg = dataclasses.replace(
         base, teacher=dataclasses.replace(base.teacher, **spec.get("teacher", {})),
         episodes=spec.get("episodes", base.episodes),
+        commands=dataclasses.replace(base.commands, **{k: tuple(v) for k, v in spec.get("commands", {}).items()}),
         action_noise_levels=tuple(spec.get("noise", base.action_noise_levels)),
         warmup_levels=tuple(spec.get("warmups", base.warmup_levels)),
         push_probability=spec.get("pushes", base.push_probability),
