@@ -34,9 +34,10 @@ import numpy as np
 import pandas as pd
 
 from ntp_lite.config import ConfigError, Presets, for_preset
+from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
-from ntp_lite.sim import DigitEnv, EnvConfig, yaw_of
+from ntp_lite.sim import DigitEnv, EnvConfig
 from ntp_lite.teacher import Teacher, TeacherConfig
 
 

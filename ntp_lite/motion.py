@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ntp_lite.config import ConfigError, NtpLiteError, Presets
+from ntp_lite.geometry import quat_wxyz_to_mat, rodrigues, rx, ry, rz  # noqa: F401
 
 #: Canonical keypoints (§1.1). Hips are hip joint centres.
 KEYPOINTS: tuple[str, ...] = (
@@ -136,54 +137,9 @@ class MotionClip:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Small geometry helpers
-def _rx(a):
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(c), np.zeros_like(c)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
-
-
-def _ry(a):
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(c), np.zeros_like(c)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
-
-
-def _rz(a):
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(c), np.zeros_like(c)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
-def quat_wxyz_to_mat(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions (w, x, y, z), normalised here -> (..., 3, 3) rotation matrices."""
-    q = np.asarray(q, float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
-def rodrigues(aa: np.ndarray) -> np.ndarray:
-    """(..., 3) axis-angle vectors -> (..., 3, 3) rotation matrices."""
-    aa = np.asarray(aa, float)
-    th = np.linalg.norm(aa, axis=-1, keepdims=True)
-    k = aa / np.maximum(th, 1e-12)
-    kx, ky, kz = np.moveaxis(k, -1, 0)
-    z = np.zeros_like(kx)
-    K = np.stack([np.stack([z, -kz, ky], -1), np.stack([kz, z, -kx], -1), np.stack([-ky, kx, z], -1)], -2)
-    th = th[..., None]
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
-
-
+# Small geometry helpers (rotations in ntp_lite.geometry)
 def _euler(axis: str, a):
-    return {"x": _rx, "y": _ry, "z": _rz}[axis](a)
+    return {"x": rx, "y": ry, "z": rz}[axis](a)
 
 
 def heading_of(clip: MotionClip) -> np.ndarray:
@@ -205,7 +161,7 @@ def canonicalize(clip: MotionClip) -> MotionClip:
     idx = np.flatnonzero(ok)[:n]
     head = heading_of(c)[idx]
     psi = float(np.arctan2(np.sin(head).mean(), np.cos(head).mean()))
-    R = _rz(np.array(-psi))
+    R = rz(np.array(-psi))
     pos = (c.pos - np.array([pel[i0, 0], pel[i0, 1], 0.0])) @ R.T
     return dataclasses.replace(c, pos=pos.astype(np.float32))
 
@@ -371,7 +327,7 @@ def _deepmimic_fk(frames: np.ndarray) -> np.ndarray:
         return quat_wxyz_to_mat(frames[:, sl[name] : sl[name] + 4])
 
     def ang(name):
-        return _rz(frames[:, sl[name]])
+        return rz(frames[:, sl[name]])
 
     def tf(R, p, v):
         return p + np.einsum("tij,j->ti", R, v)
@@ -597,7 +553,7 @@ def _smooth_profile(rng, T, fps, lo, hi, n_knots=3):
 def _leg_points(sub: _Subject, side: str, hip, flex, knee, ankle, abd, rot, toe_out):
     """World-aligned (heading-frame) hip, knee, ankle, heel, toe for arrays of angles [rad] (T,)."""
     sgn = 1.0 if side == "l" else -1.0
-    R = _rz(rot) @ _rx(sgn * abd)  # abduction moves the foot outward (+y for left)
+    R = rz(rot) @ rx(sgn * abd)  # abduction moves the foot outward (+y for left)
     th = flex  # thigh absolute angle from vertical, forward positive
     sh = th - knee
     ft = sh + ankle  # foot pitch (toe up positive)
@@ -607,7 +563,7 @@ def _leg_points(sub: _Subject, side: str, hip, flex, knee, ankle, abd, rot, toe_
 
     kneep = hip + np.einsum("tij,tj->ti", R, d(th, sub.thigh))
     ankp = kneep + np.einsum("tij,tj->ti", R, d(sh, sub.shank))
-    Rf = _rz(rot + sgn * toe_out) @ _rx(sgn * abd)
+    Rf = rz(rot + sgn * toe_out) @ rx(sgn * abd)
     fwd = np.stack([np.cos(ft), np.zeros_like(ft), np.sin(ft)], -1)
     up = np.stack([-np.sin(ft), np.zeros_like(ft), np.cos(ft)], -1)
     heel = ankp + np.einsum("tij,tj->ti", Rf, -0.2 * sub.foot * fwd - sub.ankle_h * up)
@@ -619,7 +575,7 @@ def _body_frame(sub, phase_l, angles_l, angles_r, abd_l, abd_r, pelvis_rot, tilt
     """Root-relative keypoints (T, K, 3) in the heading frame (root = hip midpoint)."""
     T = len(phase_l)
     out = np.zeros((T, len(KEYPOINTS), 3))
-    Rp = _rz(pelvis_rot)
+    Rp = rz(pelvis_rot)
     for s, ang, abd in (("l", angles_l, abd_l), ("r", angles_r, abd_r)):
         sgn = 1.0 if s == "l" else -1.0
         hip = np.einsum("tij,j->ti", Rp, np.array([0.0, sgn * sub.hip_w / 2, 0.0]))
@@ -637,7 +593,7 @@ def _body_frame(sub, phase_l, angles_l, angles_r, abd_l, abd_r, pelvis_rot, tilt
         )
         out[:, KP[f"{s}_hip"]], out[:, KP[f"{s}_knee"]], out[:, KP[f"{s}_ankle"]] = hip, k, a
         out[:, KP[f"{s}_heel"]], out[:, KP[f"{s}_toe"]] = h, t
-    Rt = _rz(-0.5 * pelvis_rot) @ _ry(lean)  # trunk counter-rotates, leans forward with speed
+    Rt = rz(-0.5 * pelvis_rot) @ ry(lean)  # trunk counter-rotates, leans forward with speed
     for name, v in (("spine", (0, 0, 0.12)), ("neck", (0, 0, 0.34)), ("head", (0.02, 0, 0.42))):
         out[:, KP[name]] = np.einsum("tij,j->ti", Rt, np.array(v) * sub.H)
     hip_mean = 0.5 * (angles_l[:, 0] + angles_r[:, 0])
@@ -645,7 +601,7 @@ def _body_frame(sub, phase_l, angles_l, angles_r, abd_l, abd_r, pelvis_rot, tilt
         sgn = 1.0 if s == "l" else -1.0
         sh = np.einsum("tij,j->ti", Rt, np.array([-0.01, sgn * sub.shoulder_w / 2, sub.trunk]))
         swing = arm_amp * (other[:, 0] - hip_mean) + np.deg2rad(5.0)  # contralateral hip
-        Ra = Rt @ _rx(np.full(T, sgn * np.deg2rad(8.0)))
+        Ra = Rt @ rx(np.full(T, sgn * np.deg2rad(8.0)))
         el = sh + np.einsum(
             "tij,tj->ti", Ra, np.stack([np.sin(swing), 0 * swing, -np.cos(swing)], -1) * sub.upper_arm
         )
@@ -661,7 +617,7 @@ def _root_solve(body, psi, stance, dt, flight_ok):
     body (T, K, 3) heading-frame keypoints; psi (T,) heading; stance (T, 2) bool. Returns world keypoints.
     """
     T = len(body)
-    R = _rz(psi)
+    R = rz(psi)
     world_body = np.einsum("tij,tkj->tki", R, body)  # rotated, root at origin
     root = np.zeros((T, 3))
     anchors = [None, None]

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ntp_lite.config import ConfigError, NtpLiteError, Presets, atomic_write_text, config_hash, for_preset, to_dict
+from ntp_lite.geometry import projected_gravity, quat_wxyz_to_mat, quat_xyzw_to_mat, quat_xyzw_to_wxyz, rz, yaw_of
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import DEEPMIMIC_CLIPS, KP, MotionClip, MotionError, repair_lr_swaps, resample
 from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
@@ -375,7 +376,7 @@ class _BatchFK:
         T = len(Q)
         oR = np.empty((T, self.nj, 3, 3))
         op = np.empty((T, self.nj, 3))
-        Rb = _quat_xyzw_to_mat(Q[:, 3:7])
+        Rb = quat_xyzw_to_mat(Q[:, 3:7])
         oR[:, 1] = self.pl_R[1] @ Rb
         op[:, 1] = self.pl_p[1] + Q[:, 0:3] @ self.pl_R[1].T
         for js in self.levels:  # all joints of one tree depth at once
@@ -402,19 +403,6 @@ class _BatchFK:
         J[:, :, :3, 3:6] = -_skew_many(P - op[:, 1, None]) @ Rb[:, None]
         J[:, :, 3:, 3:6] = Rb[:, None]
         return P, R, J
-
-
-def _quat_xyzw_to_mat(q):
-    """(T, 4) unit quaternions (x, y, z, w), Pinocchio's order, to rotation matrices (T, 3, 3)."""
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
 
 
 class Retargeter:
@@ -584,12 +572,12 @@ class Retargeter:
         else:
             c_pts = (r_pts**2).sum(1)
         # torso: yaw to the heading, roll/pitch upright; feet: yaw from heel -> toe, flat in stance
-        Rz = _rotz_many(tg.torso_yaw[:T])
+        Rz = rz(tg.torso_yaw[:T])
         E_t = np.einsum("tji,tjk->tik", Rz, R[:, 0])
         e_t, JL_t = _log3_many(E_t, jac)
         wt = np.sqrt([cfg.w_torso_tilt, cfg.w_torso_tilt, cfg.w_torso_yaw])
         r_tor = wt * e_t
-        Ef = np.einsum("tfji,tfjk->tfik", _rotz_many(tg.foot_yaw[:T]), R[:, 1:])
+        Ef = np.einsum("tfji,tfjk->tfik", rz(tg.foot_yaw[:T]), R[:, 1:])
         e_f, JL_f = _log3_many(Ef.reshape(T * 2, 3, 3), jac)
         stance = tg.contact[:T].astype(float)
         wfl = np.where(stance > 0, np.sqrt(cfg.w_foot_flat), np.sqrt(cfg.w_foot_swing))
@@ -898,12 +886,6 @@ def _skew_many(v):
     )
 
 
-def _rotz_many(a):
-    c, s = np.cos(a), np.sin(a)
-    z, o = np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
 def _log3_many(E, jac=True):
     """Rotation vectors (N, 3) of rotation matrices (N, 3, 3) and, with ``jac``, Pinocchio's Jlog3 (N, 3, 3)."""
     tr = np.clip((np.trace(E, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
@@ -1026,10 +1008,6 @@ def limit_blas_threads(n: int = 1) -> None:
 
 # ---------------------------------------------------------------------------------------------------------------
 # Observations (§6.7)
-def _quat_xyzw_to_wxyz(q):
-    return np.concatenate([q[..., 3:4], q[..., 0:3]], -1)
-
-
 def observations(rt: Retargeter, Q: np.ndarray, V: np.ndarray, window_s: float = 1.0) -> np.ndarray:
     """(T, 49) SPEC §5 observations of a retargeted trajectory.
 
@@ -1038,10 +1016,8 @@ def observations(rt: Retargeter, Q: np.ndarray, V: np.ndarray, window_s: float =
     projected gravity R_base^T (0, 0, -1); joint positions and velocities (motor-slot order).
     """
     from ntp_lite.layout import make_observation
-    from ntp_lite.motion import quat_wxyz_to_mat
-    from ntp_lite.sim import projected_gravity, yaw_of
 
-    quat = _quat_xyzw_to_wxyz(Q[:, 3:7])
+    quat = quat_xyzw_to_wxyz(Q[:, 3:7])
     R = quat_wxyz_to_mat(quat)
     v_world = np.einsum("tij,tj->ti", R, V[:, 0:3])
     yaw = np.unwrap(yaw_of(quat))

@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from ntp_lite.config import ConfigError, Presets
+from ntp_lite.geometry import projected_gravity, yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_DIM, OBS_FIELDS, make_observation
 from ntp_lite.robot import Indices, RobotConfig, build_model
 
@@ -70,17 +71,6 @@ class EnvConfig(Presets):
         return cls(episode_seconds=2.0)
 
 
-def projected_gravity(quat_wxyz: np.ndarray) -> np.ndarray:
-    """R_baseᵀ·(0, 0, -1) for a base quaternion (w, x, y, z); shape (..., 4) -> (..., 3)."""
-    w, x, y, z = np.moveaxis(np.asarray(quat_wxyz, float), -1, 0)
-    # third row of R (R[2, :]) negated: R^T e_z = R[2, :]
-    return -np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
-
-
-def yaw_of(quat_wxyz: np.ndarray) -> np.ndarray:
-    """Heading (yaw) of a quaternion (w, x, y, z) [rad]."""
-    w, x, y, z = np.moveaxis(np.asarray(quat_wxyz, float), -1, 0)
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 # the env's semantics as functions of the MuJoCo state, shared with the dm_control face (``ntp_lite.suite``)

@@ -31,8 +31,8 @@ import mujoco
 import numpy as np
 
 from ntp_lite.config import ConfigError, Presets
+from ntp_lite.geometry import rz, yaw_of
 from ntp_lite.robot import ACTUATED_JOINTS, LEG_ACTUATED, SERVO_GAINS, TARSUS_C0, Indices
-from ntp_lite.sim import yaw_of
 
 G = 9.81
 
@@ -181,7 +181,7 @@ class Teacher:
         p_sw = data.site_xpos[self.idx.foot_sites[swing]].copy()
         L = data.subtree_angmom[self.idx.torso] + M * _cross(c - p_st, cdot)
         psi = float(yaw_of(data.qpos[3:7]))
-        Rh = _rotz(psi)
+        Rh = rz(psi)
         x, y = (Rh.T @ (c - p_st))[:2]
         Lx, Ly = (Rh.T @ L)[:2]
         self.vx_samples.append(float((Rh.T @ cdot)[0]))
@@ -214,7 +214,7 @@ class Teacher:
         d = (1.0 - beta) * self.d0 + beta * np.array([ux, uy])
         p_sw_star = p_st + Rh @ np.array([d[0], d[1], 0.0])
         p_sw_star[2] = p_st[2] + cfg.swing_apex * np.sin(np.pi * min(s, 1.0)) - 0.01 * s
-        R_sw_star = _rotz(self.psi_star + 0.5 * wz * T)
+        R_sw_star = rz(self.psi_star + 0.5 * wz * T)
         p_sw_cmd = p_sw_star.copy()
         if self.prev_sw is not None and s > 0:  # not on the tick the legs swap roles
             p_sw_cmd += cfg.swing_feedback * (self.prev_sw - p_sw)
@@ -313,8 +313,3 @@ class Teacher:
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _rotz(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -21,8 +21,9 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 import ntp_lite  # noqa: E402,F401  (registers ntp_lite/Digit-v0)
 from ntp_lite import robot  # noqa: E402
 from ntp_lite.config import ConfigError  # noqa: E402
+from ntp_lite.geometry import projected_gravity, yaw_of  # noqa: E402
 from ntp_lite.layout import OBS_DIM, make_observation  # noqa: E402
-from ntp_lite.sim import DigitEnv, EnvConfig, projected_gravity, yaw_of  # noqa: E402
+from ntp_lite.sim import DigitEnv, EnvConfig  # noqa: E402
 
 CMD, GYRO, GRAV, QPOS, QVEL = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 29), slice(29, 49)
 
