@@ -243,16 +243,3 @@ def stand(env: DigitEnv, seconds: float = 5.0) -> StandResult:
         if fell:
             break
     return StandResult(np.array(t), np.array(z), np.array(tilt), start, bool(fell))
-
-
-def show_video(frames, fps: float = 50.0, **kwargs) -> None:
-    """``mediapy.show_video`` in a notebook, using the ffmpeg binary that imageio-ffmpeg ships when none is on PATH."""
-    import shutil
-
-    import mediapy
-
-    if not shutil.which("ffmpeg"):
-        import imageio_ffmpeg
-
-        mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
-    mediapy.show_video(frames, fps=fps, **kwargs)

@@ -270,30 +270,3 @@ def toy_gait_episodes(n: int, T: int = 120, seed: int = 0, with_actions: bool = 
         action = ahead.astype(np.float32) if with_actions else np.zeros((T, ACTION_DIM), np.float32)
         episodes.append(Episode(obs, action, np.full(T, with_actions), task, {"seed": int(seed * 1000 + i)}))
     return episodes
-
-
-def token_diagram(cfg: ModelConfig, steps: int = 3, ax=None):
-    """Draw which token's output predicts what for ``cfg``'s layout (notebook 04). Returns the axes."""
-    import matplotlib.pyplot as plt
-
-    ax = ax or plt.subplots(figsize=(2.2 * steps * cfg.tokens_per_step, 2.4))[1]
-    if cfg.token_layout == "concat":
-        inputs = [f"[o{t}, ā{t}]" for t in range(steps)]
-        outputs = [f"[o{t + 1}, a{t}]" for t in range(steps)]
-    else:
-        inputs = [s for t in range(steps) for s in (f"o{t}", f"ā{t}")]
-        outputs = ([s for t in range(steps) for s in (f"o{t + 1}", f"a{t}")] if cfg.alignment == "aligned"
-                   else [s for t in range(steps) for s in (f"ā{t} = a{t - 1}", f"o{t + 1}")])
-    for i, (a, b) in enumerate(zip(inputs, outputs, strict=True)):
-        colour = "tab:blue" if a.startswith(("o", "[")) else "tab:orange"
-        ax.annotate("", xy=(i, 1.75), xytext=(i, 0.25), arrowprops={"arrowstyle": "->", "color": "grey"})
-        ax.text(i, 0, a, ha="center", va="center", bbox={"boxstyle": "round", "fc": colour, "alpha": 0.3})
-        ax.text(i, 1, f"h{i}", ha="center", va="center", fontsize=9, color="grey")
-        ax.text(i, 2, b, ha="center", va="center", bbox={"boxstyle": "round", "fc": "white", "ec": colour})
-    ax.text(-0.9, 0, "input", ha="right", va="center")
-    ax.text(-0.9, 2, "target", ha="right", va="center")
-    ax.set_xlim(-1.8, len(inputs) - 0.4)
-    ax.set_ylim(-0.5, 2.5)
-    ax.set_title(f"{cfg.token_layout}, {cfg.alignment}: ā_t = a_(t-1); [M] replaces ā_t where it is missing")
-    ax.axis("off")
-    return ax
