@@ -30,7 +30,7 @@ test: $(STAMP)
 	NTP_LITE_TINY=1 $(PY) -m pytest -n 2 --dist loadfile --nbmake tests notebooks
 
 lint: $(STAMP)
-	$(PY) -m ruff check ntp_lite tests bench notebooks
+	$(PY) -m ruff check ntp_lite tests notebooks
 
 bench: $(STAMP)
 	$(PY) -m ntp_lite bench all

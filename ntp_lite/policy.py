@@ -26,7 +26,7 @@ z-scoring and the input BatchNorm are folded into one ``x * scale + shift``; eac
 does not depend on the window) is kept, so a recompute only adds positions; matrices are contiguous inference
 copies (snapshotted at :meth:`StudentPolicy.reset`); the last layer runs past its keys and values for the last
 token only; bookkeeping (window starts) lives on the host, so a step syncs only to return its actions.
-Measured: ``bench/bench_policy.py`` (batch 1 and 35, one thread).
+Measured: ``python -m ntp_lite.benchmarks.policy`` (batch 1 and 35, one thread).
 """
 
 from __future__ import annotations

@@ -130,3 +130,22 @@ def test_every_kit_error_shares_one_base():
     assert len(errors) >= 9, errors
     stray = [c.__name__ for c in errors if not issubclass(c, NtpLiteError) and c.__name__ != "StageNotBuilt"]
     assert not stray, f"kit errors without the NtpLiteError base: {stray}"
+
+
+def test_benchmarks_ship_inside_the_package():
+    import importlib
+    import tomllib
+    from pathlib import Path
+
+    from ntp_lite import bench
+    from ntp_lite.benchmarks import BENCHMARKS
+
+    root = Path(__file__).resolve().parents[1]
+    packages = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    assert "ntp_lite.benchmarks" in packages  # so a non-editable install carries them
+    for name in BENCHMARKS:
+        mod = importlib.import_module(f"ntp_lite.benchmarks.{name}")
+        assert callable(mod.run) and callable(mod.main), name
+    assert bench.available() == sorted(BENCHMARKS)
+    with pytest.raises(SystemExit, match="no benchmark 'nope'"):
+        bench.run("nope")

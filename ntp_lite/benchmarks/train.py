@@ -10,7 +10,8 @@ pays for its data pipeline and the reference does not). The two alternate, round
 slows both alike; each reports its best round and the ratio of the per-round medians. Prints a table and a JSON
 line; it asserts nothing.
 
-    .venv/bin/python bench/bench_train.py [--preset default] [--batch 64] [--steps 30] [--rounds 3] [--threads 0]
+    .venv/bin/python -m ntp_lite.benchmarks.train [--preset default] [--batch 64] [--steps 30] [--rounds 3] \\
+        [--threads 0]
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ twice, once with all episodes in one lockstep batch (one batched KV-cache policy
 episode at a time, so ``batching_speedup`` is the gain of batching the policy. Everything runs in one process
 (``--jobs`` spreads batches over processes in real evaluations).
 
-    .venv/bin/python bench/bench_evaluate.py [--episodes 8] [--seconds 4]
+    .venv/bin/python -m ntp_lite.benchmarks.evaluate [--episodes 8] [--seconds 4]
 """
 
 from __future__ import annotations

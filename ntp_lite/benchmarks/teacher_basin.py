@@ -5,7 +5,8 @@ command, 10 s) with one noise level σ on every executed target and one warm-up,
 ``python -m ntp_lite rollout --action-noise σ --warmup W`` would report, for any ``TeacherConfig`` override.
 Used for the README's table "The teacher's basin" (each row is one invocation of this script).
 
-    .venv/bin/python bench/teacher_basin.py --sigma 0.03 --episodes 60 [--warmup 1.0] [--set swing_feedback=0]
+    .venv/bin/python -m ntp_lite.benchmarks.teacher_basin --sigma 0.03 --episodes 60 [--warmup 1.0] \\
+        [--set swing_feedback=0]
 """
 
 from __future__ import annotations

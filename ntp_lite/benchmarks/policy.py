@@ -16,7 +16,7 @@ Prints median, mean and p99 ms per step and each policy's speed-up over ``recomp
 means); it asserts nothing. Each policy's best of ``rounds`` alternating rounds is kept (a shared machine slows
 all alike); the 1-minute load average is printed beside the numbers.
 
-    .venv/bin/python bench/bench_policy.py [--preset default] [--steps 400] [--batch 1 35] [--threads 1]
+    .venv/bin/python -m ntp_lite.benchmarks.policy [--preset default] [--steps 400] [--batch 1 35] [--threads 1]
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ Two figures, each next to its reference measured in the same run:
 The ratio rollout / raw is the cost of the Python teacher, the env and the writer on top of MuJoCo. On a
 shared machine both sides of each ratio see the same load; the absolute rates do not travel, the ratios do.
 
-    .venv/bin/python bench/bench_rollout.py [--episodes 8] [--jobs 2]
+    .venv/bin/python -m ntp_lite.benchmarks.rollout [--episodes 8] [--jobs 2]
 """
 
 from __future__ import annotations

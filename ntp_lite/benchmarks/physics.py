@@ -6,7 +6,7 @@ substeps), and the ratio env / raw says how much the Python env costs on top of 
 expects ≥ 25 k raw steps/s (39-43 k measured on a shared 2-core machine). Rates per second of process CPU time
 are printed too: on a busy shared machine they are the steadier figure.
 
-    .venv/bin/python bench/bench_physics.py [--steps 20000] [--control-steps 1000] [--repeats 3]
+    .venv/bin/python -m ntp_lite.benchmarks.physics [--steps 20000] [--control-steps 1000] [--repeats 3]
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Calibrate the video cost filter: retarget emulated-video clips, compare the robot against the CLEAN targets,
 and print the cost quantiles, the errors before / after a cost threshold and the kept fraction.
 
-    .venv/bin/python bench/calibrate_video_filter.py [--clips 8] [--seconds 6] [--plain]
+    .venv/bin/python -m ntp_lite.benchmarks.calibrate_video_filter [--clips 8] [--seconds 6] [--plain]
 
 ``--plain``: plain least squares, no swap repair and the clean-clip smoothing (the settings before the video
 options), for comparison.

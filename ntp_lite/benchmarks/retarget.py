@@ -2,7 +2,7 @@
 optimisation), next to the per-frame IK alone (the reference measured in the same run). Forward-walking synthetic
 clips; the machine's load shows up directly in these numbers, so compare runs made back to back.
 
-    .venv/bin/python bench/bench_retarget.py [--seconds 10] [--clips 2]
+    .venv/bin/python -m ntp_lite.benchmarks.retarget [--seconds 10] [--clips 2]
 """
 
 from __future__ import annotations
@@ -15,15 +15,11 @@ from ntp_lite import motion as M
 from ntp_lite import retarget as R
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--clips", type=int, default=2)
-    a = ap.parse_args()
+def run(seconds: float = 10.0, clips: int = 2) -> dict:
     rt = R.Retargeter()  # single-threaded BLAS by default (RetargetConfig.single_thread_blas)
     frames = t_ik = t_all = 0.0
-    for seed in range(a.clips):
-        clip = M.synthesize_gait(M.GaitConfig(duration_s=a.seconds), seed=seed, kind="forward")
+    for seed in range(clips):
+        clip = M.synthesize_gait(M.GaitConfig(duration_s=seconds), seed=seed, kind="forward")
         t0 = time.perf_counter()
         tg = R.scale_targets(clip)
         Q = rt.per_frame_ik(tg)
@@ -34,16 +30,17 @@ def main() -> None:
         frames += tg.n_frames
         t_ik += t1 - t0
         t_all += t2 - t0
-    print(
-        json.dumps(
-            {
-                "frames": int(frames),
-                "frames_per_second": frames / t_all,
-                "ik_only_frames_per_second": frames / t_ik,
-                "optimisation_share": 1 - t_ik / t_all,
-            }
-        )
-    )
+    return {"bench": "retarget", "frames": int(frames), "frames_per_second": frames / t_all,
+            "ik_only_frames_per_second": frames / t_ik, "full_over_ik_only": t_all / t_ik,
+            "optimisation_share": 1 - t_ik / t_all}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--clips", type=int, default=2)
+    a = ap.parse_args()
+    print(json.dumps(run(a.seconds, a.clips)))
 
 
 if __name__ == "__main__":

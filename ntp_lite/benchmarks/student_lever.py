@@ -15,7 +15,7 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
 
 Data and checkpoints are cached under ``--out`` (a rerun resumes), and the last stdout line is one JSON object.
 
-    .venv/bin/python bench/student_lever.py --out runs/levers/noise03 \\
+    .venv/bin/python -m ntp_lite.benchmarks.student_lever --out runs/levers/noise03 \\
         --spec '{"episodes": 600, "noise": [0, 0.01, 0.02, 0.03], "warmups": [0, 1]}'
 """
 
