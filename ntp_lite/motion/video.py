@@ -1,0 +1,184 @@
+"""A video-reconstruction noise emulator applied to clean keypoints."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from ntp_lite.config import ConfigError, Presets
+from ntp_lite.geometry import rodrigues
+from ntp_lite.motion.clip import _LR_PAIRS, KP, MotionClip, resample
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Video-reconstruction noise emulator (§5)
+@dataclass(frozen=True)
+class VideoNoiseConfig(Presets):
+    """Magnitudes of the emulated monocular-reconstruction errors (§5; kit choices, calibrate).
+
+    fps_choices: output frame rates [Hz]; sigma_xy: image-plane joint noise [m]; depth_factor: depth-axis sigma
+    multiple; white_frac / ar_rho: temporal correlation (white share, AR(1) coefficient); limb_depth_offset: per-
+    limb constant depth offset SD [m]; bone_scale_sd: global body-shape scale SD; scale_sd: log-normal SD of the
+    root-distance scale; drift_sd: per-frame AR(1) drift of that scale; depth_jitter: per-frame root-depth jitter
+    (fraction of distance); camera_distance [m]; tilt_deg: ground tilt range [deg]; height_offset [m]; swap_rate:
+    per-frame probability that a left/right leg swap starts; swap_len: swap length range [frames]; drop_rate:
+    Bernoulli frame drop; burst_rate: per-frame probability of an occlusion burst (geometric length, mean 10,
+    max 30); smooth_sigma: tracker smoothing [frames] (0 = none).
+    """
+
+    fps_choices: tuple[float, ...] = (24.0, 25.0, 30.0)
+    sigma_xy: float = 0.02
+    depth_factor: float = 2.5
+    white_frac: float = 0.3
+    ar_rho: float = 0.9
+    limb_depth_offset: float = 0.02
+    bone_scale_sd: float = 0.05
+    scale_sd: float = 0.1
+    drift_sd: float = 0.003
+    depth_jitter: float = 0.005
+    camera_distance: tuple[float, float] = (3.0, 12.0)
+    tilt_deg: tuple[float, float] = (1.0, 5.0)
+    height_offset: tuple[float, float] = (0.03, 0.08)
+    swap_rate: float = 0.0075
+    swap_len: tuple[int, int] = (2, 10)
+    drop_rate: float = 0.03
+    burst_rate: float = 0.003
+    smooth_sigma: float = 1.0
+
+    def __post_init__(self):
+        for name in (
+            "sigma_xy",
+            "limb_depth_offset",
+            "bone_scale_sd",
+            "scale_sd",
+            "drift_sd",
+            "depth_jitter",
+            "swap_rate",
+            "drop_rate",
+            "burst_rate",
+            "smooth_sigma",
+        ):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"VideoNoiseConfig.{name}: {getattr(self, name)!r}; expected >= 0")
+        if not self.fps_choices or min(self.fps_choices) <= 0:
+            raise ConfigError(f"VideoNoiseConfig.fps_choices: {self.fps_choices!r}; expected positive rates")
+        if not (0 <= self.white_frac <= 1) or not (0 <= self.ar_rho < 1):
+            raise ConfigError(f"VideoNoiseConfig.white_frac/ar_rho: {self.white_frac!r}/{self.ar_rho!r}")
+        if self.depth_factor < 1:
+            raise ConfigError(f"VideoNoiseConfig.depth_factor: {self.depth_factor!r}; expected >= 1")
+        if self.drop_rate >= 0.5 or self.swap_rate >= 0.2:
+            raise ConfigError(
+                f"VideoNoiseConfig.drop_rate/swap_rate: {self.drop_rate!r}/{self.swap_rate!r} too big"
+            )
+
+
+def _ar_noise(rng, shape, rho, white_frac):
+    """Unit-variance noise along axis 0: white_frac share white, the rest AR(1) with coefficient rho."""
+    e = rng.normal(size=shape)
+    ar = np.zeros(shape)
+    ar[0] = rng.normal(size=shape[1:])
+    s = np.sqrt(1 - rho**2)
+    for t in range(1, shape[0]):
+        ar[t] = rho * ar[t - 1] + s * e[t]
+    return np.sqrt(white_frac) * rng.normal(size=shape) + np.sqrt(1 - white_frac) * ar
+
+
+def emulate_video(clip: MotionClip, cfg: VideoNoiseConfig | None = None, seed: int = 0) -> MotionClip:
+    """What a monocular tracker would output for ``clip`` (§5, stages 1-9). ``meta["video_noise"]`` records the
+    per-clip draws (camera, fps, swaps, drops); the clip's source becomes ``video``."""
+    cfg = cfg or VideoNoiseConfig.default()
+    rng = np.random.default_rng(seed)
+    fps = float(cfg.fps_choices[int(rng.integers(len(cfg.fps_choices)))])
+    c = resample(clip.full(), fps)  # 8: frame rate
+    pos = c.pos.astype(float).copy()
+    T, K = pos.shape[:2]
+    pel = pos[:, KP["pelvis"]]
+    # 1: static camera somewhere around the subject's mean position
+    centre = pel.mean(0)
+    az = rng.uniform(-np.pi, np.pi)
+    dist = rng.uniform(*cfg.camera_distance)
+    cam = centre + dist * np.array([np.cos(az), np.sin(az), 0.0])
+    cam[2] = rng.uniform(1.0, 2.0)
+    # 2: body shape (global bone scale about the pelvis)
+    rel = (pos - pel[:, None]) * rng.normal(1.0, cfg.bone_scale_sd)
+    # 3: articulated noise, anisotropic in camera axes, correlated in time, per-limb depth offsets
+    ray = pel - cam
+    ray[:, 2] = 0
+    depth = ray / np.linalg.norm(ray, axis=1, keepdims=True)  # (T, 3) horizontal viewing direction
+    lat = np.stack([-depth[:, 1], depth[:, 0], np.zeros(T)], -1)
+    up = np.array([0.0, 0.0, 1.0])
+    n = _ar_noise(rng, (T, K, 3), cfg.ar_rho, cfg.white_frac)
+    fast = np.zeros(K)
+    fast[[KP["l_ankle"], KP["r_ankle"], KP["l_toe"], KP["r_toe"], KP["l_wrist"], KP["r_wrist"]]] = 1.0
+    sig = cfg.sigma_xy * (1 + 0.5 * fast)[None, :, None]  # motion-blur inflation on fast segments
+    limb_off = rng.normal(0, cfg.limb_depth_offset, K)
+    noise = (
+        n[..., 0:1] * sig * lat[:, None]
+        + n[..., 1:2] * sig * up
+        + (n[..., 2:3] * sig * cfg.depth_factor + limb_off[None, :, None]) * depth[:, None]
+    )
+    rel = rel + noise
+    # 4: root depth scale drift
+    s0 = np.exp(rng.normal(0, cfg.scale_sd))
+    drift = np.cumsum(rng.normal(0, cfg.drift_sd, T))
+    scale = s0 * np.exp(drift) * (1 + rng.normal(0, cfg.depth_jitter, T))
+    root = cam + (pel - cam) * scale[:, None]
+    pos = root[:, None] + rel
+    # 5: ground tilt and height offset
+    tilt = np.deg2rad(rng.uniform(*cfg.tilt_deg))
+    tax = rng.uniform(-np.pi, np.pi)
+    Rt = rodrigues(np.array([np.cos(tax), np.sin(tax), 0.0]) * tilt)
+    pos = (pos - centre) @ Rt.T + centre
+    pos[..., 2] += rng.choice([-1, 1]) * rng.uniform(*cfg.height_offset)
+    # 6: left/right leg swaps
+    swaps = []
+    t = 0
+    while t < T:
+        if rng.random() < cfg.swap_rate:
+            L = int(rng.integers(cfg.swap_len[0], cfg.swap_len[1] + 1))
+            for a, b in _LR_PAIRS[:5]:
+                pos[t : t + L, [a, b]] = pos[t : t + L, [b, a]]
+            swaps.append([t, min(T, t + L)])
+            t += L
+        t += 1
+    # 9: tracker smoothing (before drops: the tracker smooths what it saw)
+    if cfg.smooth_sigma > 0:
+        from scipy.ndimage import gaussian_filter1d
+
+        pos = gaussian_filter1d(pos, cfg.smooth_sigma, axis=0, mode="nearest")
+    # 7: dropped frames and occlusion bursts
+    valid = c.valid.copy()
+    drop = rng.random(T) < cfg.drop_rate
+    t = 0
+    while t < T:
+        if rng.random() < cfg.burst_rate:
+            L = int(min(30, rng.geometric(1 / 10)))
+            drop[t : t + L] = True
+            t += L
+        t += 1
+    valid[drop] = False
+    meta = dict(
+        c.meta,
+        video_noise={
+            "seed": int(seed),
+            "fps": fps,
+            "camera_distance_m": round(float(dist), 3),
+            "tilt_deg": round(float(np.rad2deg(tilt)), 3),
+            "scale": round(float(s0), 4),
+            "swaps": swaps,
+            "dropped_frames": int(drop.sum()),
+        },
+        clean_origin=c.origin,
+    )
+    return dataclasses.replace(
+        c,
+        pos=pos.astype(np.float32),
+        valid=valid,
+        source="video",
+        origin=f"video_emulated:{c.origin}",
+        meta=meta,
+    )
+
+
