@@ -1,0 +1,309 @@
+"""The ``retarget`` stage: sources, the cost filter, obs-only episodes, the sharded run and its CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ntp_lite.config import ConfigError, Presets, atomic_write_text, config_hash, for_preset, to_dict
+from ntp_lite.layout import ACTION_DIM
+from ntp_lite.motion import DEEPMIMIC_CLIPS, MotionClip, MotionError
+from ntp_lite.retarget.observe import observations
+from ntp_lite.retarget.solver import SOURCES, RetargetConfig, Retargeter, RetargetError, scale_targets
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Sources, filter, dataset
+@dataclass(frozen=True)
+class RetargetRunConfig(Presets):
+    """What ``retarget`` produces: source, clip count and length, sub-configs. ``jobs``: parallel workers."""
+
+    source: str = "synthetic"
+    clips: int = 24
+    clip_seconds: float = 10.0
+    shard_size: int = 8
+    jobs: int = 1
+    retarget: RetargetConfig = dataclasses.field(default_factory=RetargetConfig)
+
+    def __post_init__(self):
+        if self.source not in SOURCES:
+            raise ConfigError(
+                f"RetargetRunConfig.source: unknown source {self.source!r}; expected one of {SOURCES}"
+            )
+        if self.clips < 1:
+            raise ConfigError(f"RetargetRunConfig.clips: {self.clips!r}; expected >= 1")
+        if not (1.0 <= self.clip_seconds <= 120.0):
+            raise ConfigError(f"RetargetRunConfig.clip_seconds: {self.clip_seconds!r}; expected [1, 120] s")
+        if self.shard_size < 1 or self.jobs < 1:
+            raise ConfigError(
+                f"RetargetRunConfig.shard_size/jobs: {self.shard_size!r}/{self.jobs!r}; expected >= 1"
+            )
+
+    @classmethod
+    def tiny(cls) -> RetargetRunConfig:
+        return cls(clips=2, clip_seconds=2.0, shard_size=2)
+
+    @classmethod
+    def paper(cls) -> RetargetRunConfig:
+        return cls(clips=200, retarget=RetargetConfig.paper())
+
+
+def source_clip(
+    source: str,
+    seed: int,
+    clip_seconds: float,
+    path: str | None = None,
+    trusted: bool = False,
+    index: int = 0,
+) -> tuple[MotionClip, MotionClip | None]:
+    """The clip a run of ``source`` retargets for ``seed``: (clip, clean clip for the video stream or None)."""
+    from ntp_lite import motion as M
+
+    if source in ("synthetic", "video"):
+        cfg = dataclasses.replace(M.GaitConfig.default(), duration_s=clip_seconds)
+        clean = M.synthesize_gait(cfg, seed=seed)
+        if source == "synthetic":
+            return clean, None
+        return M.emulate_video(clean, M.VideoNoiseConfig.default(), seed=seed + 1), clean
+    if source == "deepmimic":
+        name = M.DEEPMIMIC_CLIPS[index % 2]
+        probe = M.load_deepmimic(name, strides=1)
+        strides = max(1, int(np.ceil(clip_seconds / probe.duration)))
+        return M.load_deepmimic(name, strides=strides), None
+    if path is None:
+        raise ConfigError(f"source {source!r} needs --path FILE")
+    loader = {
+        "bvh": lambda p: M.load_bvh(p),
+        "amass": lambda p: M.load_amass(p, trusted=trusted),
+        "phalp": lambda p: M.load_phalp(p, trusted=trusted),
+    }[source]
+    return loader(path), None
+
+
+def keep_clip(metrics: dict, source: str, cfg: RetargetConfig) -> bool:
+    """The paper's filter by optimisation cost (§6.8). MoCap / synthetic: mean keypoint error <= cap and no
+    bound violations. Video: normalised cost <= ``video_max_cost`` and error <= ``video_max_error_m``."""
+    err = metrics["mean_keypoint_error_cm"] / 100
+    if not np.isfinite(err):
+        return False
+    if source in ("video", "phalp"):
+        return (
+            metrics["cost_normalised"] <= cfg.video_max_cost
+            and err <= cfg.video_max_error_m
+            and metrics["limit_violations"] == 0
+        )
+    return err <= cfg.mocap_max_error_m and metrics["limit_violations"] == 0
+
+
+def task_of(source: str) -> str:
+    return {"synthetic": "synthetic", "video": "video", "phalp": "video"}.get(source, "mocap")
+
+
+def make_episode_from(
+    rt: Retargeter, clip: MotionClip, source: str, seed: int, clean: MotionClip | None = None
+):
+    """Retarget ``clip`` and return (Episode or None if filtered out, per-clip record)."""
+    from ntp_lite.dataset import Episode
+
+    t0 = time.perf_counter()
+    try:
+        res = rt.retarget(clip)
+    except (RetargetError, MotionError) as e:
+        return None, {"seed": int(seed), "origin": clip.origin, "kept": False, "error": str(e)}
+    secs = time.perf_counter() - t0
+    met = res.metrics
+    if clean is not None:  # the video stream: robot vs the clean (noise-free) scaled targets
+        try:
+            tc = scale_targets(clean, rt.cfg.fps)
+            n = min(len(tc.points), len(res.points))
+            # root-relative (hip midpoint): the emulated camera shifts and scales the whole trajectory
+            a = res.points[:n] - 0.5 * (res.points[:n, 0:1] + res.points[:n, 1:2])
+            b = tc.points[:n] - 0.5 * (tc.points[:n, 0:1] + tc.points[:n, 1:2])
+            e = np.linalg.norm(a - b, axis=2)
+            met["clean_keypoint_error_cm"] = float(100 * e[tc.point_valid[:n]].mean())
+        except RetargetError:
+            pass
+    kept = keep_clip(met, source, rt.cfg)
+    rec = {
+        "seed": int(seed),
+        "origin": clip.origin,
+        "kept": bool(kept),
+        "seconds": secs,
+        "kind": clip.meta.get("kind"),
+        **{k: v for k, v in met.items() if k != "cost_history"},
+    }
+    if not kept:
+        return None, rec
+    obs = observations(rt, res.q, res.qd)
+    T = len(obs)
+    meta = {
+        "origin": clip.origin,
+        "seed": int(seed),
+        "source_fps": float(clip.fps),
+        "retarget_cost": met["cost_normalised"],
+        "kp_err_mean_m": met["mean_keypoint_error_cm"] / 100,
+        "foot_skate_cm_per_step": met["foot_slide_cm_per_step"],
+        "penetration_max_m": met["penetration_max_cm"] / 100,
+        "limit_violations": met["limit_violations"],
+        "licence": str(clip.meta.get("licence", "unknown")),
+        "fell": False,
+        "command_schedule": clip.meta.get("command_schedule"),
+        "retarget_metrics": {k: (round(v, 6) if isinstance(v, float) else v) for k, v in met.items()},
+    }
+    ep = Episode(
+        obs=obs,
+        action=np.zeros((T, ACTION_DIM), np.float32),
+        has_action=np.zeros(T, bool),
+        task=task_of(source),
+        meta=meta,
+    )
+    return ep, rec
+
+
+class _ClipJob:
+    """Picklable ``make_episode(seed)`` for ``ntp_lite.dataset.generate``; logs every clip (kept or not)."""
+
+    def __init__(
+        self, run_cfg: RetargetRunConfig, log_dir: Path, path: str | None, trusted: bool, base_seed: int | None = None
+    ):
+        self.run_cfg, self.log_dir, self.path, self.trusted = run_cfg, Path(log_dir), path, trusted
+        self.base_seed = base_seed
+        self._rt = None
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_rt"} | {"_rt": None}
+
+    def __call__(self, seed: int):
+        if self._rt is None:
+            self._rt = Retargeter(self.run_cfg.retarget)
+        index = int(seed) % 2
+        if self.run_cfg.source == "deepmimic" and self.base_seed is not None:  # walk, run in episode order
+            from ntp_lite.dataset import episode_seed
+
+            order = [episode_seed(self.base_seed, i) for i in range(self.run_cfg.clips)]
+            index = order.index(int(seed)) % 2 if int(seed) in order else index
+        clip, clean = source_clip(
+            self.run_cfg.source,
+            int(seed) % (2**31),
+            self.run_cfg.clip_seconds,
+            self.path,
+            self.trusted,
+            index,
+        )
+        ep, rec = make_episode_from(self._rt, clip, self.run_cfg.source, seed, clean)
+        atomic_write_text(self.log_dir / f"clip-{seed}.json", json.dumps(rec, sort_keys=True) + "\n")
+        return ep
+
+
+def run(
+    run_cfg: RetargetRunConfig,
+    out: str | Path,
+    seed: int = 0,
+    path: str | None = None,
+    trusted: bool = False,
+    progress: bool = False,
+) -> dict:
+    """Retarget ``run_cfg.clips`` clips of ``run_cfg.source`` into an obs-only dataset under ``out``; returns the
+    metrics dict of the CLI (SPEC §6) plus per-source statistics. File sources retarget the one file."""
+    from ntp_lite.dataset import generate
+
+    out = Path(out)
+    n = 1 if run_cfg.source in ("bvh", "amass", "phalp") else run_cfg.clips
+    if run_cfg.source == "deepmimic":  # two distinct clips (walk, run), independent of the seed
+        n = min(n, len(DEEPMIMIC_CLIPS))
+    # the output folder and the stored config never hold ``jobs``: any number of workers writes the same bytes,
+    # so a run with other ``jobs`` resumes this one
+    key = dataclasses.replace(run_cfg, jobs=1)
+    h = config_hash(key, {"seed": seed, "path": str(path)})
+    root = out / "retarget" / f"{run_cfg.source}-{h}"
+    log_dir = root / "meta" / "ntp_retarget"
+    job = _ClipJob(dataclasses.replace(run_cfg, clips=n), log_dir, path, trusted, seed)
+    t0 = time.perf_counter()
+    res = generate(
+        root,
+        job,
+        n,
+        seed=seed,
+        config={"retarget_run": to_dict(key), "path": str(path)},
+        shard_size=run_cfg.shard_size,
+        jobs=run_cfg.jobs,
+        progress=progress,
+    )
+    wall = time.perf_counter() - t0
+    recs = [json.loads(p.read_text()) for p in sorted(log_dir.glob("clip-*.json"))]
+    wanted = {int(r["seed"]) for r in res.records}
+    recs = [r for r in recs if int(r["seed"]) in wanted] if wanted else recs
+    return {**summarize(recs, root, wall), "shards_done": len(res.shards_done),
+            "shards_skipped": len(res.shards_skipped)}
+
+
+def summarize(recs: list[dict], root: Path | str, wall_s: float | None = None) -> dict:
+    """CLI metrics from per-clip records: counts, errors before / after the filter, violations, throughput."""
+    ok = [r for r in recs if "mean_keypoint_error_cm" in r]
+    kept = [r for r in ok if r["kept"]]
+
+    def mean(rs, k):
+        v = [r[k] for r in rs if k in r and r[k] is not None and np.isfinite(r[k])]
+        return float(np.mean(v)) if v else None
+
+    frames = sum(r["frames"] for r in ok)
+    secs = sum(r["seconds"] for r in ok)
+    out = {
+        "clips": len(recs),
+        "kept": len(kept),
+        "kept_fraction": len(kept) / max(len(recs), 1),
+        "mean_keypoint_error_cm": mean(ok, "mean_keypoint_error_cm"),
+        "mean_keypoint_error_cm_kept": mean(kept, "mean_keypoint_error_cm"),
+        "legs_keypoint_error_cm": mean(ok, "legs_keypoint_error_cm"),
+        "arms_keypoint_error_cm": mean(ok, "arms_keypoint_error_cm"),
+        "limit_violations": int(sum(r["limit_violations"] for r in ok)),
+        "integration_residual_max": max((r["integration_residual_max"] for r in ok), default=None),
+        "foot_slide_cm_per_step": mean(ok, "foot_slide_cm_per_step"),
+        "source_foot_slide_cm_per_step": mean(ok, "source_foot_slide_cm_per_step"),
+        "penetration_max_cm": max((r["penetration_max_cm"] for r in ok), default=None),
+        "penetration_mean_cm": mean(ok, "penetration_mean_cm"),
+        "cost_normalised_mean": mean(ok, "cost_normalised"),
+        "frames_per_second": frames / secs if secs > 0 else None,
+        "failed": len(recs) - len(ok),
+        "dataset": str(root),
+    }
+    if any("clean_keypoint_error_cm" in r for r in ok):
+        out["clean_keypoint_error_cm"] = mean(ok, "clean_keypoint_error_cm")
+        out["clean_keypoint_error_cm_kept"] = mean(kept, "clean_keypoint_error_cm")
+    if wall_s is not None:
+        out["wall_seconds"] = wall_s
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def add_cli_arguments(parser) -> None:
+    parser.add_argument(
+        "--source", choices=SOURCES, default="synthetic", help="motion source (default synthetic)"
+    )
+    parser.add_argument("--path", default=None, help="input file for bvh / amass / phalp")
+    parser.add_argument("--clips", type=int, default=None, help="number of clips (default: the preset's)")
+    parser.add_argument(
+        "--clip-seconds", type=float, default=None, help="clip length [s] (default: the preset's)"
+    )
+    parser.add_argument("--jobs", type=int, default=1, help="parallel workers (default 1)")
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="allow loading pickle-based inputs (PHALP .pkl): only for files you trust",
+    )
+
+
+def run_cli(args) -> dict:
+    cfg = for_preset(RetargetRunConfig, args.preset)
+    over = {"source": args.source, "jobs": args.jobs}
+    if args.clips is not None:
+        over["clips"] = args.clips
+    if args.clip_seconds is not None:
+        over["clip_seconds"] = args.clip_seconds
+    cfg = dataclasses.replace(cfg, **over)
+    return run(cfg, args.out, seed=args.seed, path=args.path, trusted=args.trust_pickle)
