@@ -37,64 +37,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ntp_lite.config import NtpLiteError
+from ntp_lite.checkpoint import FORMAT as CHECKPOINT_FORMAT
+from ntp_lite.checkpoint import CheckpointError, load_checkpoint
 from ntp_lite.model import KVCache, ModelConfig, ModelError, NTPTransformer
 from ntp_lite.tokens import Normalizer
 
-CHECKPOINT_FORMAT = "ntp_lite.checkpoint/1"
 #: the shipped default student: weights (with their config and normalisation inside) and what made and measured them
 PRETRAINED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "student_default.safetensors"
 PRETRAINED_RECORD = PRETRAINED_WEIGHTS.with_suffix(".json")
-CHECKPOINT_META_KEY = "ntp_lite"  # the one safetensors metadata entry: JSON with config, stats, step, hash
-
-
-class CheckpointError(NtpLiteError, ValueError):
-    """A checkpoint is missing, foreign or incomplete; the message names the file and the field."""
-
-
-def read_safetensors(path: str | Path) -> tuple[dict, dict]:
-    """Tensors and the ``ntp_lite`` JSON metadata of a kit safetensors file."""
-    from safetensors import safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    try:
-        with safe_open(str(path), framework="pt", device="cpu") as f:
-            raw = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as e:  # safetensors raises its own error types for truncated or foreign files
-        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({e})") from None
-    if CHECKPOINT_META_KEY not in raw:
-        raise CheckpointError(f"{path}: metadata field {CHECKPOINT_META_KEY!r} is missing (not an ntp_lite "
-                              f"checkpoint?)")
-    try:
-        meta = json.loads(raw[CHECKPOINT_META_KEY])
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path}: metadata field {CHECKPOINT_META_KEY!r} is not JSON ({e})") from None
-    return tensors, meta
-
-
-def load_checkpoint(path: str | Path, device="cpu") -> tuple[NTPTransformer, Normalizer, dict]:
-    """Model (in eval mode), normalisation statistics and metadata from ``model.safetensors``."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "model.safetensors"
-    state, meta = read_safetensors(path)
-    for key in ("model_config", "stats"):
-        if key not in meta:
-            raise CheckpointError(f"{path}: metadata field {key!r} is missing")
-    try:
-        cfg = ModelConfig(**meta["model_config"])
-    except TypeError as e:
-        raise CheckpointError(f"{path}: metadata field 'model_config' does not fit ModelConfig ({e})") from None
-    model = NTPTransformer(cfg)
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise CheckpointError(f"{path}: tensors do not match the model config (missing {missing[:3]}, "
-                              f"unexpected {unexpected[:3]})")
-    model.to(device).eval()
-    return model, Normalizer.from_stats(meta["stats"]), meta
 
 
 class StudentPolicy:

@@ -32,11 +32,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ntp_lite.checkpoint import FORMAT as CHECKPOINT_FORMAT
+from ntp_lite.checkpoint import read_safetensors, write_safetensors
 from ntp_lite.config import (
     ConfigError,
     NtpLiteError,
     Presets,
-    atomic_write_bytes,
     atomic_write_text,
     config_hash,
     for_preset,
@@ -44,7 +45,6 @@ from ntp_lite.config import (
     write_config_json,
 )
 from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
-from ntp_lite.policy import CHECKPOINT_FORMAT, CHECKPOINT_META_KEY
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -234,22 +234,6 @@ def _data_id(datasets) -> list:
 
 
 # --- checkpoints ----------------------------------------------------------------------------------------------
-def _save_safetensors(path: Path, tensors: dict, metadata: dict) -> Path:
-    """One metadata entry (``ntp_lite``: sorted-key JSON): safetensors writes several in a random order, and
-    the same run must give the same bytes."""
-    from safetensors.torch import save
-
-    tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
-    blob = json.dumps(metadata, sort_keys=True, separators=(",", ":"))
-    return atomic_write_bytes(path, save(tensors, metadata={CHECKPOINT_META_KEY: blob}))
-
-
-def _load_safetensors(path: Path) -> tuple[dict, dict]:
-    from ntp_lite.policy import read_safetensors
-
-    return read_safetensors(path)
-
-
 def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict, list]:
     sd = opt.state_dict()
     tensors = {f"optim.{i}.{k}": v for i, st in sd["state"].items() for k, v in st.items()
@@ -273,9 +257,9 @@ def save_checkpoint(workdir: Path, model: NTPTransformer, opt, normalizer: Norma
             "stats": json.loads(normalizer.to_json()), "step": step, "config_hash": run_hash, **(extra or {})}
     weights = {k: v for k, v in model.state_dict().items()}
     otensors, groups = _optimizer_tensors(opt)
-    _save_safetensors(workdir / "train_state.safetensors", {**{f"model.{k}": v for k, v in weights.items()},
+    write_safetensors(workdir / "train_state.safetensors", {**{f"model.{k}": v for k, v in weights.items()},
                                                             **otensors}, {**meta, "param_groups": groups})
-    return _save_safetensors(workdir / "model.safetensors", weights, meta)
+    return write_safetensors(workdir / "model.safetensors", weights, meta)
 
 
 # --- evaluation -----------------------------------------------------------------------------------------------
@@ -440,7 +424,7 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
     start = 0
     state_path, log_path = workdir / "train_state.safetensors", workdir / "log.csv"
     if resume and state_path.is_file():
-        tensors, meta = _load_safetensors(state_path)
+        tensors, meta = read_safetensors(state_path)
         if meta.get("config_hash") != run_hash:
             raise TrainError(f"{state_path}: field 'config_hash' is {meta.get('config_hash')!r}, this run is "
                              f"{run_hash!r}: the checkpoint belongs to another config or data")

@@ -1,0 +1,77 @@
+"""The checkpoint format: one safetensors file of weights plus one JSON metadata entry, written and read here only.
+
+``model.safetensors`` (deployable) holds the model's tensors and, under the metadata key :data:`META_KEY`, sorted-key
+JSON with ``format`` (:data:`FORMAT`), ``model_config``, ``train_config``, the normalisation ``stats``, ``step``,
+``config_hash`` and what the trainer adds (e.g. ``data``). ``train_state.safetensors`` (for resuming) adds the
+optimizer state. One metadata entry, sorted keys: the same run gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ntp_lite.config import NtpLiteError, atomic_write_bytes
+from ntp_lite.model import ModelConfig, NTPTransformer
+from ntp_lite.tokens import Normalizer
+
+FORMAT = "ntp_lite.checkpoint/1"
+META_KEY = "ntp_lite"  # the one safetensors metadata entry: JSON with config, stats, step, hash
+
+
+class CheckpointError(NtpLiteError, ValueError):
+    """A checkpoint is missing, foreign or incomplete; the message names the file and the field."""
+
+
+def write_safetensors(path: Path, tensors: dict, metadata: dict) -> Path:
+    """Write ``tensors`` with ``metadata`` as the one :data:`META_KEY` entry (atomically)."""
+    from safetensors.torch import save
+
+    tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+    blob = json.dumps(metadata, sort_keys=True, separators=(",", ":"))
+    return atomic_write_bytes(path, save(tensors, metadata={META_KEY: blob}))
+
+
+def read_safetensors(path: str | Path) -> tuple[dict, dict]:
+    """Tensors and the ``ntp_lite`` JSON metadata of a kit safetensors file."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            raw = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # safetensors raises its own error types for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({e})") from None
+    if META_KEY not in raw:
+        raise CheckpointError(f"{path}: metadata field {META_KEY!r} is missing (not an ntp_lite "
+                              f"checkpoint?)")
+    try:
+        meta = json.loads(raw[META_KEY])
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: metadata field {META_KEY!r} is not JSON ({e})") from None
+    return tensors, meta
+
+
+def load_checkpoint(path: str | Path, device="cpu") -> tuple[NTPTransformer, Normalizer, dict]:
+    """Model (in eval mode), normalisation statistics and metadata from ``model.safetensors``."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.safetensors"
+    state, meta = read_safetensors(path)
+    for key in ("model_config", "stats"):
+        if key not in meta:
+            raise CheckpointError(f"{path}: metadata field {key!r} is missing")
+    try:
+        cfg = ModelConfig(**meta["model_config"])
+    except TypeError as e:
+        raise CheckpointError(f"{path}: metadata field 'model_config' does not fit ModelConfig ({e})") from None
+    model = NTPTransformer(cfg)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: tensors do not match the model config (missing {missing[:3]}, "
+                              f"unexpected {unexpected[:3]})")
+    model.to(device).eval()
+    return model, Normalizer.from_stats(meta["stats"]), meta
