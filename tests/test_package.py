@@ -121,10 +121,10 @@ def test_every_kit_error_shares_one_base():
     from ntp_lite.config import NtpLiteError
 
     errors = []
-    for mod in pkgutil.iter_modules(ntp_lite.__path__):
-        if mod.name in ("suite", "__main__"):
+    for mod in pkgutil.walk_packages(ntp_lite.__path__, "ntp_lite."):
+        if mod.name in ("ntp_lite.suite", "ntp_lite.__main__"):
             continue
-        m = importlib.import_module(f"ntp_lite.{mod.name}")
+        m = importlib.import_module(mod.name)
         errors += [c for _, c in inspect.getmembers(m, inspect.isclass)
                    if issubclass(c, Exception) and c.__module__ == m.__name__]
     assert len(errors) >= 9, errors
