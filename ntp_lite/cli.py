@@ -1,4 +1,4 @@
-"""``python -m ntp_lite STAGE``: one subcommand per pipeline stage (SPEC §6).
+"""``python -m ntp_lite STAGE``: one subcommand per pipeline stage (one JSON object on the last stdout line).
 
 Each stage lives in its own module, which provides ``add_cli_arguments(parser)`` and ``run_cli(args) -> dict``.
 This file only adds the common flags (``--preset``, ``--seed``, ``--out``), dispatches, and prints the stage's

@@ -1,4 +1,4 @@
-"""Load the exported MJCF in Pinocchio, with the two fixes the kit relies on (digit_model.md §16).
+"""Load the exported MJCF in Pinocchio, with the two fixes the kit relies on.
 
 * Position limits: Pinocchio 4.1 stores ``range - ref`` for hinges with ``ref != 0`` while its FK uses the
   unshifted coordinate, so :func:`load_pinocchio` overwrites every limited joint's limits with ``jnt_range``.

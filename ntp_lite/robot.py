@@ -1,6 +1,6 @@
 """The Digit-like humanoid, built procedurally with ``mujoco.MjSpec`` from tables of public numbers.
 
-Facts and their sources: ``shared/design/digit_model.md`` (section numbers below refer to it). No third-party XML or
+Facts and their sources: ``data_cards/robot.md``. No third-party XML or
 meshes are used. The default variant has open-chain legs with the springs welded and the passive tarsus coupled to
 the knee by a joint equality (``tarsus = c0 - knee``, c0 = -0.0025 rad with ``ref = q_nom``): nq 29, nv 28,
 26 independent DoF, 20 ``<position>`` servos in Agility's motor order with the toe A/B slots holding toe
@@ -8,7 +8,7 @@ pitch/roll.
 
 Conventions: SI units, radians. Every body frame is world-aligned at the nominal pose, its origin is its joint
 anchor, and every hinge has ``ref = q_nom``, so ``qpos0`` is the nominal pose in the Agility sign convention
-(right side = negated left side for a mirror-symmetric pose, §3).
+(right side = negated left side for a mirror-symmetric pose).
 """
 
 from __future__ import annotations
@@ -34,11 +34,11 @@ TORSO_BODY = "torso"
 IMU_SITE = "imu"
 KEYFRAME = "stand"
 
-#: c0 of the coupling tarsus = c0 - knee for the kit's ref convention (§5.3): -0.2315 + 0.2290 (left side).
+#: c0 of the coupling tarsus = c0 - knee for the kit's ref convention: -0.2315 + 0.2290 (left side).
 TARSUS_C0 = -0.0025
 
 # ---------------------------------------------------------------------------------------------------------------
-# Tables (left side, §4, §7.1, §8). Anchors/axes: world coordinates at the nominal pose, relative to the torso origin.
+# Tables (left side). Anchors/axes: world coordinates at the nominal pose, relative to the torso origin.
 # name: (parent body, anchor, axis, range_deg, q_nom)
 _JOINTS_L = {
     "hip_roll": ("torso", (-0.0010, 0.0910, 0.0000), (-1.0, 0.0, 0.0), (-60, 60), 0.3330),
@@ -60,7 +60,7 @@ _JOINT_BODY = {
     "shoulder_roll": "shoulder_roll_link", "shoulder_pitch": "upper_arm", "shoulder_yaw": "shoulder_yaw_link",
     "elbow": "forearm",
 }
-# body: (mass, com rel. body origin, (Ixx, Iyy, Izz, Ixy, Ixz, Iyz)) — §7.1, linkage parts lumped (47.925 kg)
+# body: (mass, com rel. body origin, (Ixx, Iyy, Izz, Ixy, Ixz, Iyz)) — linkage parts lumped (47.925 kg)
 _BODIES_L = {
     "torso": (15.028, (0.0016, 0.0002, 0.2593), (0.37591, 0.34419, 0.09873, -0.00009, 0.00850, 0.00007)),
     "hip_roll_link": (0.915, (-0.0314, 0.0003, -0.0020), (0.00077, 0.00115, 0.00102, 0.0, -0.00001, 0.0)),
@@ -76,21 +76,21 @@ _BODIES_L = {
     "shoulder_yaw_link": (1.065, (-0.0125, 0.0218, -0.1113), (0.00689, 0.00674, 0.00101, 0.00014, -0.00067, 0.00126)),
     "forearm": (0.551, (0.0713, 0.0003, -0.0831), (0.00559, 0.00965, 0.00424, -0.00008, 0.00460, 0.00010)),
 }
-# joint: (armature, damping, frictionloss) — §8.2 (toe armature 0 as validated with the teacher)
+# joint: (armature, damping, frictionloss) (toe armature 0 as validated with the teacher)
 _PASSIVE = {
     "hip_roll": (0.17382, 1.0, 1.0), "hip_yaw": (0.06790, 1.0, 1.0), "hip_pitch": (0.12047, 1.0, 0.5),
     "knee": (0.12047, 1.0, 0.5), "tarsus": (0.0, 0.1, 0.0), "toe_pitch": (0.0, 0.1, 0.0), "toe_roll": (0.0, 0.1, 0.0),
     "shoulder_roll": (0.17382, 2.0, 2.0), "shoulder_pitch": (0.17382, 2.0, 2.0), "shoulder_yaw": (0.06790, 2.0, 2.0),
     "elbow": (0.17382, 2.0, 2.0),
 }
-# actuated joint: (kp, kv, force limit) — §8.3
+# actuated joint: (kp, kv, force limit)
 SERVO_GAINS = {
     "hip_roll": (600.0, 30.0, 126.7), "hip_yaw": (400.0, 20.0, 79.2), "hip_pitch": (600.0, 30.0, 216.9),
     "knee": (800.0, 30.0, 231.3), "toe_pitch": (300.0, 8.0, 80.0), "toe_roll": (100.0, 4.0, 24.0),
     "shoulder_roll": (200.0, 10.0, 126.7), "shoulder_pitch": (200.0, 10.0, 126.7),
     "shoulder_yaw": (200.0, 10.0, 79.2), "elbow": (200.0, 10.0, 126.7),
 }
-# collision capsules between consecutive anchors: body -> (from joint anchor, to point, radius) (§11.1, suggested)
+# collision capsules between consecutive anchors: body -> (from joint anchor, to point, radius)
 _CAPSULES_L = {
     "thigh": ("hip_pitch", "knee", 0.05),
     "shin": ("knee", "tarsus", 0.03),
@@ -111,7 +111,7 @@ class RobotConfig(Presets):
 
     variant: only ``"default"`` (open-chain legs, springs welded, tarsus coupled) is built and validated.
     leg_scale: scales every leg segment below the hip pitch (thigh, shin, tarsus, foot offsets) [-].
-    floor_solref: floor contact (time constant [s], damping ratio [-]); the floor has priority 1 so it wins (§11.3).
+    floor_solref: floor contact (time constant [s], damping ratio [-]); the floor has priority 1 so it wins.
     floor_solimp: floor contact impedance (d_min, d_max, width [m], midpoint, power); ``None`` = MuJoCo default.
     floor_friction: floor (slide, torsion, roll) friction.
     timestep: physics step [s]. iterations: Newton solver iterations.
@@ -189,7 +189,7 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     cfg = cfg or RobotConfig.default()
     s = mujoco.MjSpec()
     s.modelname = "ntp_lite_digit"
-    s.compiler.degree = False  # §5.1: radians before anything is added
+    s.compiler.degree = False  # radians before anything is added
     s.compiler.autolimits = True
     s.option.timestep = cfg.timestep
     s.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
@@ -225,7 +225,7 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
                      mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)
 
     bodies = {}
-    for side in SIDES:  # legs first (torso -> left leg -> right leg -> arms), §5.1 step 5
+    for side in SIDES:  # legs first (torso -> left leg -> right leg -> arms)
         _build_chain(torso, side, LEG_JOINTS, cfg, bodies)
     for side in SIDES:
         _build_chain(torso, side, ARM_JOINTS, cfg, bodies)
@@ -241,7 +241,7 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
         foot.add_site(name=f"{side}_foot_mid", pos=list(mid), size=[0.01, 0, 0])
         hand = _mirror_vec(_HAND_L, side) - _mirror_vec(_JOINTS_L["elbow"][1], side)
         bodies[f"{side}_forearm"].add_site(name=f"{side}_hand", pos=list(hand), size=[0.02, 0, 0])
-        # tarsus = c0 - knee, as polycoef on deviations from qpos0 (§5.3)
+        # tarsus = c0 - knee, as polycoef on deviations from qpos0
         eq = s.add_equality(name=f"{side}_achilles", type=mujoco.mjtEq.mjEQ_JOINT,
                             name1=f"{side}_tarsus", name2=f"{side}_knee")
         eq.data[:5] = [0.0, -1.0, 0.0, 0.0, 0.0]
@@ -250,10 +250,10 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     for a, b in (("left_foot", "right_foot"), ("left_tarsus", "right_tarsus"), ("left_shin", "right_shin")):
         p = s.add_pair(name=f"{a}__{b}", geomname1=a, geomname2=b)
         p.condim = 3
-        p.friction = [1.0, 1.0, 0.005, 0.0001, 0.0001]  # pairs do not inherit geom friction (§11.3)
+        p.friction = [1.0, 1.0, 0.005, 0.0001, 0.0001]  # pairs do not inherit geom friction
         p.solref = [0.005, 1.0]
 
-    for j in ACTUATED_JOINTS:  # declared in motor-slot order, so ctrl[i] is slot i (§14)
+    for j in ACTUATED_JOINTS:  # declared in motor-slot order, so ctrl[i] is slot i
         kp, kv, flim = SERVO_GAINS[j.split("_", 1)[1]]
         act = s.add_actuator(name=j, target=j, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=kp, kv=kv)
@@ -273,7 +273,7 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     s.add_sensor(name="angmom", type=mujoco.mjtSensor.mjSENS_SUBTREEANGMOM, objtype=mujoco.mjtObj.mjOBJ_BODY,
                  objname=TORSO_BODY)
 
-    # keyframe `stand`: soles 0.5 mm above the floor (§14)
+    # keyframe `stand`: soles 0.5 mm above the floor
     sole = _leg_anchor("toe_pitch", "left", cfg.leg_scale)[2] + _FOOT_CENTRE_FROM_TOE[2] - _FOOT_HALF[2]
     z0 = -sole + 0.0005
     torso.pos = [0, 0, z0]
@@ -284,7 +284,7 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
 
 
 def _collide(geom) -> None:
-    """Robot collision geom: touches the floor only through bitmasks (§11.2)."""
+    """Robot collision geom: touches the floor only through bitmasks."""
     geom.contype, geom.conaffinity, geom.condim = 0, 1, 3
     geom.friction = list(_CONTACT_FRICTION)
     geom.solref = [0.005, 1.0]
@@ -338,7 +338,7 @@ def export_xml(path: str | Path, cfg: RobotConfig | None = None) -> Path:
 # ---------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Indices:
-    """Index maps computed by name from a compiled model (§14)."""
+    """Index maps computed by name from a compiled model."""
 
     act_qpos: np.ndarray  # (20,) qpos index of each actuated joint, motor-slot order
     act_dof: np.ndarray  # (20,) dof index of each actuated joint
@@ -413,11 +413,11 @@ def run_cli(args) -> dict:
 # ----------------------------------------------------------------------------------------------------------
 # Inspection helpers (notebook 01, data card).
 
-#: The real Agility Digit v3 (digit_model.md §0, §2, §8.1), for side-by-side tables.
+#: The real Agility Digit v3, for side-by-side tables.
 DIGIT_FACTS = {"height_m": 1.6, "mass_kg": 45.0, "dof": 30, "actuated": 20}
 
-#: Real Digit joint torque limit [N·m] and velocity limit [rad/s] per joint (§8.1). The toe entries are the
-#: toe A/B motors (41.98 N·m each), which the kit replaces by toe pitch/roll servos (≈ 80 / 24 N·m, §9).
+#: Real Digit joint torque limit [N·m] and velocity limit [rad/s] per joint. The toe entries are the
+#: toe A/B motors (41.98 N·m each), which the kit replaces by toe pitch/roll servos (≈ 80 / 24 N·m).
 DIGIT_MOTORS = {
     "hip_roll": (126.68, 4.58), "hip_yaw": (79.18, 7.33), "hip_pitch": (216.93, 8.51), "knee": (231.32, 8.51),
     "toe_pitch": (41.98, 11.52), "toe_roll": (41.98, 11.52),
@@ -430,7 +430,7 @@ def joint_table(model: mujoco.MjModel):
     """One row per hinge joint of a compiled model (a ``pandas.DataFrame``), the real Digit's numbers beside.
 
     Columns: joint (index), motor slot (-1 = passive), child body, body mass [kg], range [deg] of the kit and
-    of the real robot (§4), nominal q [rad], kp [N·m/rad], kv [N·m·s/rad], force limit of the kit [N·m],
+    of the real robot, nominal q [rad], kp [N·m/rad], kv [N·m·s/rad], force limit of the kit [N·m],
     torque and velocity limits of the real motor [N·m, rad/s], armature [kg·m²], damping [N·m·s/rad].
     """
     import pandas as pd

@@ -1,8 +1,8 @@
 """Teacher and model-based rollouts: commands, pushes, randomization, and the episodes they make.
 
-Two sources (teacher.md §5, §9; the paper's §Dataset):
+Two sources:
 
-* ``teacher`` — complete trajectories: SPEC §5 observation + the 20 position targets the teacher sent.
+* ``teacher`` — complete trajectories: observation (``ntp_lite.layout``) + the 20 position targets the teacher sent.
 * ``model_based`` — the same controller family treated as a torque-level controller, so actions are withheld
   (``action`` = 0, ``has_action`` = false), with per-episode randomized walking height ("leg length"), step
   clearance and floor bounciness, and a wider command range that includes backward walking.
@@ -45,7 +45,7 @@ class CommandRange:
     std: tuple[float, float, float] = (0.3, 0.08, 0.25)
     lo: tuple[float, float, float] = (0.0, -0.15, -0.5)
     hi: tuple[float, float, float] = (0.85, 0.15, 0.5)
-    # the teacher's envelope (teacher.md §5.2): yaw rate limited at speed, feet cross when turning fast
+    # the teacher's envelope: yaw rate limited at speed, feet cross when turning fast
     yaw_limit_fast: float = 0.4  # |yaw| cap when |vx| > fast_speed
     fast_speed: float = 0.3
     backward_fraction: float = 0.0  # share of episodes drawn from U(backward_lo, 0) in vx instead
@@ -87,7 +87,7 @@ class RolloutConfig:
     push_force: tuple[float, float] = (60.0, 60.0)  # U(lo, hi) [N], fixed random horizontal direction
     push_duration: float = 0.1
     push_window: tuple[float, float] = (2.0, 8.0)
-    # model-based randomization (teacher.md §9), drawn per episode when randomize=True
+    # model-based randomization, drawn per episode when randomize=True
     randomize: bool = False
     torso_height_range: tuple[float, float] = (0.94, 1.00)
     swing_apex_range: tuple[float, float] = (0.05, 0.10)
@@ -145,8 +145,8 @@ class RolloutConfig:
         base = for_preset(cls, preset)
         if source == "model_based":
             # wider commands incl. backward walking; the controller family is validated to vx [-0.5, 0.8],
-            # |vy| <= 0.15, |yaw| <= 0.5 (teacher.md §9), so the paper's [-1, 1] box is narrowed to that
-            # the normal is clipped at 0 in vx; 30 % of episodes instead draw vx ~ U(-0.5, 0) (teacher.md §9)
+            # |vy| <= 0.15, |yaw| <= 0.5, so the paper's [-1, 1] box is narrowed to that
+            # the normal is clipped at 0 in vx; 30 % of episodes instead draw vx ~ U(-0.5, 0)
             cmds = CommandRange(mean=(0.3, 0.0, 0.0), std=(0.3, 0.08, 0.25), lo=(0.0, -0.15, -0.5),
                                 hi=(0.8, 0.15, 0.5), backward_fraction=0.3)
             # no action noise: the model-based variant withholds its actions, noise would only blur its states
@@ -370,7 +370,7 @@ class EpisodeMaker:
 
 def rollout(cfg: RolloutConfig, out: str | Path, *, seed: int = 0, jobs: int = 1,
             shard: tuple[int, int] | None = None, progress: bool = True) -> dict:
-    """Generate ``cfg.episodes`` episodes into a dataset under ``out`` (resumable). Returns SPEC §6 metrics."""
+    """Generate ``cfg.episodes`` episodes into a dataset under ``out`` (resumable). Returns the CLI's metrics."""
     out = Path(out)
     t0 = time.perf_counter()
     result = generate(out, EpisodeMaker(cfg), cfg.episodes, seed=seed, config=to_dict(cfg),

@@ -1,4 +1,4 @@
-"""The MuJoCo environment: 1 kHz physics, 50 Hz control, SPEC §5 observation and action.
+"""The MuJoCo environment: 1 kHz physics, 50 Hz control, the observation and action of ``ntp_lite.layout``.
 
 ``DigitEnv`` is a Gymnasium env (registered as ``ntp_lite/Digit-v0``).
 
@@ -11,7 +11,7 @@
 * start: ``reset(options={"joint_offset": (20,) rad})`` starts from the ``stand`` keyframe with those offsets added
   to the actuated joints (clipped to their ranges): a perturbed pose.
 * command: ``reset(options={"command": (vx, vy, yaw_rate)})`` or ``env.set_command(...)`` mid-episode; the env owns
-  a first-order low-pass (τ = 0.15 s) and observes the filtered command (teacher.md §5.3).
+  a first-order low-pass (τ = 0.15 s) and observes the filtered command.
 * termination: base below 0.6 m, torso tilt beyond ``max_tilt`` (60°), or a diverged simulation (NaN, MuJoCo
   warnings); ``info["fell"]`` / ``info["diverged"]`` say which. Truncation at ``episode_seconds``.
 * ``info`` carries privileged state for teachers and metrics (base position, quaternion, world linear velocity,
@@ -228,7 +228,7 @@ class StandResult(NamedTuple):
 def stand(env: DigitEnv, seconds: float = 5.0) -> StandResult:
     """Reset ``env`` to the keyframe and hold its targets (ctrl = q_nom) for ``seconds`` with servos alone.
 
-    No balance controller: this shows what the PD gains and the geometry do on their own (digit_model.md V13).
+    No balance controller: this shows what the PD gains and the geometry do on their own.
     """
     env.reset(seed=0)
     target = env.model.key_ctrl[env.idx.key_stand].copy()

@@ -3,17 +3,17 @@
 Documented in ``data_cards/teacher_rollouts.md`` and the README ("The teacher's basin"); the § numbers only label
 the steps. Per 50 Hz tick:
 
-1. gait clock (§3.1): nominal step period T, stance switch at s >= 1 or on swing-foot touchdown after s > 0.5; the
+1. gait clock: nominal step period T, stance switch at s >= 1 or on swing-foot touchdown after s > 0.5; the
    clock runs faster while the planned foothold is clipped (step-time adaptation, ``step_hurry``);
-2. privileged state (§3.2): CoM c, CoM velocity ċ, stance sole point p_st, angular momentum about the stance point
+2. privileged state: CoM c, CoM velocity ċ, stance sole point p_st, angular momentum about the stance point
    L = L_com + M·(c - p_st) × ċ, all in the measured heading frame;
 3. ALIP prediction to the end of the step and the foothold u that gives the desired end-of-next-step momentum
-   (§3.3-3.4), with a velocity integrator on v_x (§3.5);
-4. a cosine swing trajectory to u (§3.6) with task-space feedback on the measured swing foot (``swing_feedback``),
-   heading integration with the measured step duration (§3.7);
+  , with a velocity integrator on v_x;
+4. a cosine swing trajectory to u with task-space feedback on the measured swing foot (``swing_feedback``),
+   heading integration with the measured step duration;
 5. per-leg damped-least-squares IK from a torso target (the stance hip becomes the torso attitude and height
-   controller, §3.8-3.9), with the tarsus column folded into the knee (tarsus = c0 - knee);
-6. feed-forward torques folded into the targets as q* = q_IK + τ/kp (§3.10); counter-swinging arms (§3.11).
+   controller), with the tarsus column folded into the knee (tarsus = c0 - knee);
+6. feed-forward torques folded into the targets as q* = q_IK + τ/kp; counter-swinging arms.
 
 Steps 1 and 4's feedback terms are what let the teacher survive joint-level errors (noise on its targets): with
 both off it falls in 42 / 60 episodes at OU σ 0.03 rad and 60 / 60 at σ 0.05; with both on in 13 / 60 and
@@ -39,9 +39,9 @@ G = 9.81
 
 @dataclass(frozen=True)
 class TeacherConfig(Presets):
-    """Controller parameters (teacher.md §4.2). Lengths [m], times [s], torques [N·m]."""
+    """Controller parameters. Lengths [m], times [s], torques [N·m]."""
 
-    step_period: float = 0.36  # T; a multiple of the 20 ms tick (teacher.md §3.1: 0.35 s ran as 0.36 s)
+    step_period: float = 0.36  # T; a multiple of the 20 ms tick
     step_width: float = 0.30  # w
     torso_height: float = 0.98  # z_b, torso origin above the stance sole
     alip_height: float = 0.92  # H (= z_b - 0.06)
@@ -260,7 +260,7 @@ class Teacher:
 
     # ------------------------------------------------------------------------------------------------------------
     def _knee_gravity(self, data, side: int) -> float:
-        """Knee component of J_pᵀ·(0, 0, -M·g) at the current state, tarsus folded, clipped (§3.10)."""
+        """Knee component of J_pᵀ·(0, 0, -M·g) at the current state, tarsus folded, clipped."""
         jacp = np.zeros((3, self.model.nv))
         mujoco.mj_jacSite(self.model, data, jacp, None, self.idx.foot_sites[side])
         dk = self.leg_dofs[side][3]

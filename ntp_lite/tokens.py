@@ -72,7 +72,7 @@ class Normalizer:
 
     @classmethod
     def from_episodes(cls, episodes: Sequence) -> Normalizer:
-        """Statistics of these episodes (actions only over frames that have them, SPEC §5)."""
+        """Statistics of these episodes (actions only over frames that have them)."""
         if not episodes:
             raise TokenError("stats: no episodes to compute statistics from")
         has = np.concatenate([np.asarray(e.has_action, bool) for e in episodes])

@@ -1,4 +1,4 @@
-"""``python -m ntp_lite STAGE``: the JSON-last-line contract (SPEC §6). This part: the ``robot`` stage."""
+"""``python -m ntp_lite STAGE``: the JSON-last-line contract. This part: the ``robot`` stage."""
 
 from __future__ import annotations
 

@@ -134,7 +134,7 @@ def test_layout_constants_match_the_design():
         "left_elbow",
     )
     assert TASKS == ("teacher", "model_based", "mocap", "synthetic", "video")
-    # naming trap (design §8): only the two real features may start with observation/action; no '/' or _is_pad
+    # naming trap: only the two real features may start with observation/action; no '/' or _is_pad
     for name in D.FEATURES:
         assert "/" not in name and not name.endswith("_is_pad")
         if name.startswith(("observation", "action")):

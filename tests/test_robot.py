@@ -1,4 +1,4 @@
-"""Builder validation: digit_model.md §17 (V1-V15, V17, V18), the stand, names in code, bad options."""
+"""Builder validation, the stand, names in code, bad options."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ MODEL_NAME = re.compile(r"(left|right)_[a-z][a-z_]*[a-z]")
 HUMAN_KEYPOINTS = {f"{side}_{k}" for side in ("left", "right")
                    for k in ("hip", "ankle", "heel", "toe", "shoulder", "wrist", "collar", "eye", "ear")}
 
-# digit_model.md §4 (left side, nominal pose, relative to the torso origin): anchor, axis, range [deg], q_nom.
+# the builder's joint table (left side, nominal pose, relative to the torso origin): anchor, axis, range [deg], q_nom.
 TABLE_4 = {
     "hip_roll": ((-0.0010, 0.0910, 0.0000), (-1.0, 0.0, 0.0), (-60, 60), 0.3330),
     "hip_yaw": ((-0.0450, 0.0931, -0.0505), (0.0, 0.0422, -0.9991), (-40, 40), -0.0266),
@@ -36,7 +36,7 @@ TABLE_4 = {
     "shoulder_yaw": ((-0.0745, 0.2408, 0.2581), (-0.1092, 0.2075, -0.9721), (-100, 100), -0.0086),
     "elbow": ((-0.0951, 0.3168, 0.0863), (-0.0086, 0.9777, 0.2096), (-77.5, 77.5), 0.3448),
 }
-# §4 "direction of motion" (left side, +0.1 rad from nominal): site, expected displacement {axis: metres},
+# "direction of motion" (left side, +0.1 rad from nominal): site, expected displacement {axis: metres},
 # expected world rotation-vector component {axis: rad}.
 MOTION = {
     "hip_roll": ("left_foot_mid", {1: -0.100}, {0: -0.1}),

@@ -1,4 +1,4 @@
-"""Tests for ntp_lite.teacher: teacher.md §11 T1, T6, T7, T8, T10 (T9 is in test_rollouts.py)."""
+"""Tests for ntp_lite.teacher: structure, gait, tracking, pushes, noise (rollout-level checks: test_rollouts)."""
 
 from __future__ import annotations
 
@@ -111,7 +111,7 @@ def test_t7_folded_jacobian_matches_finite_differences_of_coupled_fk(env, side):
     mujoco.mj_jacSite(m, d, jacp, jacr, teacher.idx.foot_sites[side])
     J = np.vstack([jacp, jacr])[:, teacher.leg_dofs[side]]
     td = teacher.tarsus_dof[side]
-    J[:, 3] -= np.concatenate([jacp[:, td], jacr[:, td]])  # the fold of teacher.md §3.9
+    J[:, 3] -= np.concatenate([jacp[:, td], jacr[:, td]])  # the tarsus fold: J_knee <- J_knee - J_tarsus
     h = 1e-6
     for j, adr in enumerate(teacher.leg_qpos[side]):
         qp, qm = q.copy(), q.copy()
@@ -158,7 +158,7 @@ def test_t8_knee_gravity_feed_forward_sign_and_size_standing(env):
 
 def test_t8_feed_forward_offsets_in_the_targets(env):
     """Two teachers see the same states; one has the hip-roll support or knee feed-forward switched off. Their
-    targets differ by exactly τ/kp on the stance joint (q* = q_IK + τ/kp, teacher.md §3.10)."""
+    targets differ by exactly τ/kp on the stance joint (q* = q_IK + τ/kp)."""
     env.reset(seed=0)
     base = TeacherConfig.default()
     a = Teacher(env.model, base)

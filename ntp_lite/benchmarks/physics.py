@@ -1,10 +1,9 @@
-"""Physics throughput of the Digit-like model standing: raw ``mj_step`` vs ``DigitEnv.step`` (SPEC §7).
+"""Physics throughput of the Digit-like model standing: raw ``mj_step`` vs ``DigitEnv.step``.
 
 Both loops run on one core from the ``stand`` keyframe with the keyframe targets held, so they integrate the
 same model through the same states (8 foot contacts). The env figure counts physics steps (control steps ×
-substeps), and the ratio env / raw says how much the Python env costs on top of MuJoCo. digit_model.md V16
-expects ≥ 25 k raw steps/s (39-43 k measured on a shared 2-core machine). Rates per second of process CPU time
-are printed too: on a busy shared machine they are the steadier figure.
+substeps), and the ratio env / raw says how much the Python env costs on top of MuJoCo.
+Rates per second of process CPU time are printed too: on a busy shared machine they are the steadier figure.
 
     .venv/bin/python -m ntp_lite.benchmarks.physics [--steps 20000] [--control-steps 1000] [--repeats 3]
 """

@@ -1,4 +1,4 @@
-"""Per-step policy latency: the KV-cached policy vs recomputing the window (SPEC §7).
+"""Per-step policy latency: the KV-cached policy vs recomputing the window.
 
 One thread, the default model (random weights: latency does not depend on them), steady state (the window has
 been full for a while), at batch 1 (one robot) and batch 35 (the evaluator steps its 245 envs 35 at a time).

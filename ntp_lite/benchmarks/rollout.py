@@ -1,4 +1,4 @@
-"""Teacher rollout throughput vs raw MuJoCo physics of the same steps (SPEC §7, teacher.md §11 T11).
+"""Teacher rollout throughput vs raw MuJoCo physics of the same steps.
 
 Two figures, each next to its reference measured in the same run:
 

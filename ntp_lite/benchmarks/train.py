@@ -1,4 +1,4 @@
-"""Training throughput: the kit's training step vs a plain PyTorch reference of the same size (SPEC §7).
+"""Training throughput: the kit's training step vs a plain PyTorch reference of the same size.
 
 Kit: the real thing, :func:`ntp_lite.train.train_step` (masked loss, fused AdamW from
 :func:`ntp_lite.train.make_optimizer`, gradient clipping) on batches its data pipeline builds every step

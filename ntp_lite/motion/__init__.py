@@ -1,13 +1,13 @@
 """Human motion sources, all yielding one type: :class:`MotionClip` (named keypoints [m], world frame, z up).
 
 * :func:`load_deepmimic`: the real DeepMimic walk / run clips shipped in ``pybullet_data`` (one stride each), with
-  forward kinematics of their skeleton, per-clip grounding and loop tiling (§2.1).
+  forward kinematics of their skeleton, per-clip grounding and loop tiling.
 * :func:`synthesize_gait`: a contact-consistent synthetic gait generator (normative sagittal joint-angle curves
   by speed, anthropometrics, stance foot pinned to the ground): forward, backward, turning, side-stepping,
-  standing and running (§4). The embedded default that gives the volume.
-* :func:`load_bvh`, :func:`load_amass`, :func:`load_phalp`: users' own files (§3). PHALP files are pickles and load
+  standing and running. The embedded default that gives the volume.
+* :func:`load_bvh`, :func:`load_amass`, :func:`load_phalp`: users' own files. PHALP files are pickles and load
   only with ``trusted=True``. Malformed files raise :class:`MotionError` naming the file and the field.
-* :func:`emulate_video`: a video-reconstruction noise emulator (§5) applied to clean keypoints.
+* :func:`emulate_video`: a video-reconstruction noise emulator applied to clean keypoints.
 
 Frame convention of every clip: right-handed, z up, metres; x is the initial walking direction where known.
 """

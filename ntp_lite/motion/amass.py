@@ -19,7 +19,7 @@ from ntp_lite.motion.clip import (
 )
 
 # ---------------------------------------------------------------------------------------------------------------
-# AMASS .npz (§3.1)
+# AMASS .npz
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
 _SMPL_TO_KP = {
     0: "pelvis",
@@ -45,7 +45,7 @@ _SMPL_TO_KP = {
 
 def _smpl_rest_offsets(H: float = 1.72) -> np.ndarray:
     """Our own anthropometric rest offsets (22, 3) in the SMPL canonical frame (x left, y up, z forward), from
-    stature fractions (§4.2); nothing is taken from the SMPL template."""
+    stature fractions; nothing is taken from the SMPL template."""
     o = np.zeros((22, 3))
     o[1], o[2] = (0.045 * H, -0.05, 0.0), (-0.045 * H, -0.05, 0.0)
     o[3], o[6], o[9] = (0, 0.10, -0.01), (0, 0.13, 0.0), (0, 0.05, 0.01)

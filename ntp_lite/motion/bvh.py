@@ -19,7 +19,7 @@ from ntp_lite.motion.clip import (
 )
 
 # ---------------------------------------------------------------------------------------------------------------
-# BVH (§3.4)
+# BVH
 _BVH_MAP = {  # canonical keypoint: accepted joint names (CMU cgspeed, LaFAN1, Mixamo without prefix)
     "pelvis": ("Hips", "hip", "Hip"),
     "l_hip": ("LeftUpLeg", "LeftHip"),

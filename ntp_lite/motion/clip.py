@@ -12,7 +12,7 @@ import numpy as np
 from ntp_lite.config import NtpLiteError
 from ntp_lite.geometry import rx, ry, rz
 
-#: Canonical keypoints (§1.1). Hips are hip joint centres.
+#: Canonical keypoints. Hips are hip joint centres.
 KEYPOINTS: tuple[str, ...] = (
     "pelvis",
     "l_hip",
@@ -208,7 +208,7 @@ def _check_leg(pos: np.ndarray, path, where: str = "units") -> float:
 
 
 def repair_lr_swaps(clip: MotionClip, margin: float = 0.8) -> MotionClip:
-    """Undo left/right leg label swaps of a tracker (§5 stage 6) by per-frame assignment.
+    """Undo left/right leg label swaps of a tracker by per-frame assignment.
 
     Going through the frames in order, each frame's leg keypoints (hip, knee, ankle, heel, toe; relative to the
     hip midpoint, which a swap does not move) are relabelled when the swapped labelling is closer, by the factor

@@ -11,7 +11,7 @@ from ntp_lite.geometry import quat_wxyz_to_mat, rz
 from ntp_lite.motion.clip import KEYPOINTS, KP, MotionClip, MotionError, _file_meta, canonicalize, estimate_contact
 
 # ---------------------------------------------------------------------------------------------------------------
-# DeepMimic clips in pybullet_data (§2.1)
+# DeepMimic clips in pybullet_data
 DEEPMIMIC_CLIPS = ("walk", "run")
 _DM_SCALE = 0.25  # DeepMimic loads humanoid.urdf with globalScaling 0.25
 # link offsets (unscaled humanoid.urdf, Y-up, x forward, +z right)

@@ -11,7 +11,7 @@ from ntp_lite.geometry import rodrigues, rx, ry, rz
 from ntp_lite.motion.clip import GRAVITY, KEYPOINTS, KP, MotionClip, MotionError, canonicalize
 
 # ---------------------------------------------------------------------------------------------------------------
-# Synthetic contact-consistent gait (§4)
+# Synthetic contact-consistent gait
 # Schwartz et al. 2008 sagittal means [deg] at 0, 10, ..., 90 % of the cycle (heel strike = 0 %), per speed class.
 _SCHWARTZ = {  # class: (hip flexion, knee flexion, ankle dorsiflexion)
     "VerySlow": (
@@ -85,7 +85,7 @@ GAIT_KINDS = ("forward", "turning", "backward", "side_step", "standing", "runnin
 
 @dataclass(frozen=True)
 class GaitConfig(Presets):
-    """Synthetic gait generator settings (human_motion.md §4.1; magnitudes are kit choices).
+    """Synthetic gait generator settings (magnitudes are kit choices).
 
     duration_s: clip length [s]; fps: native rate [Hz]; kinds/kind_weights: gait kinds and their sampling weights;
     walk_speed: forward speed range [m/s] (sampling weighted towards the low end by ``slow_bias``); run_speed [m/s];
@@ -264,7 +264,7 @@ def _body_frame(sub, phase_l, angles_l, angles_r, abd_l, abd_r, pelvis_rot, tilt
 
 
 def _root_solve(body, psi, stance, dt, flight_ok):
-    """Pin stance feet to the ground: root xy from fixed anchors, z from the lowest stance-foot point (§4.4 step 5).
+    """Pin stance feet to the ground: root xy from fixed anchors, z from the lowest stance-foot point.
 
     body (T, K, 3) heading-frame keypoints; psi (T,) heading; stance (T, 2) bool. Returns world keypoints.
     """
@@ -338,7 +338,7 @@ def _root_solve(body, psi, stance, dt, flight_ok):
 def synthesize_gait(
     cfg: GaitConfig | None = None, seed: int = 0, kind: str | None = None, speed: float | None = None
 ) -> MotionClip:
-    """One synthetic clip (human_motion.md §4.4). ``kind`` (one of :data:`GAIT_KINDS`) and ``speed`` [m/s]
+    """One synthetic clip. ``kind`` (one of :data:`GAIT_KINDS`) and ``speed`` [m/s]
     override the sampled ones. Exact contact labels; ``meta`` holds the subject, gait parameters and the nominal
     command schedule."""
     cfg = cfg or GaitConfig.default()
@@ -455,7 +455,7 @@ def _roll_within_reach(world, f, reach):
 
 
 def _pin_feet(world, stance, sub, clearance=0.005):
-    """Make every stance phase contact-consistent, in place (§4.4 step 5 for both feet in double support).
+    """Make every stance phase contact-consistent, in place (both feet in double support).
 
     The root solve follows one anchor at a time, so with two feet down the other one slides. Here each stance
     foot is translated so that its contact point (heel, then the toe once it is lower: heel-to-toe roll) stays
@@ -609,7 +609,7 @@ def _cyclic_body(sub, cfg, kind, v, omega, T, dt, rng):
             a[:, 1] *= 0.6
         return a + noise
 
-    # speed calibration (§4.4 step 6): scale the hip excursion so the realised stride matches the target
+    # speed calibration: scale the hip excursion so the realised stride matches the target
     for _ in range(3 if not side else 0):
         al, arr = angles(phl, ar_t[:, 0], amp), angles(phr, ar_t[:, 1], amp)
         body = _body_frame(sub, phl, al, arr, 0 * v, 0 * v, 0 * v, np.deg2rad(11.0), 0 * v, 0.0, 0 * v)

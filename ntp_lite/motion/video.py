@@ -13,10 +13,10 @@ from ntp_lite.motion.clip import _LR_PAIRS, KP, MotionClip, resample
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Video-reconstruction noise emulator (§5)
+# Video-reconstruction noise emulator
 @dataclass(frozen=True)
 class VideoNoiseConfig(Presets):
-    """Magnitudes of the emulated monocular-reconstruction errors (§5; kit choices, calibrate).
+    """Magnitudes of the emulated monocular-reconstruction errors (kit choices, calibrate).
 
     fps_choices: output frame rates [Hz]; sigma_xy: image-plane joint noise [m]; depth_factor: depth-axis sigma
     multiple; white_frac / ar_rho: temporal correlation (white share, AR(1) coefficient); limb_depth_offset: per-
@@ -86,7 +86,7 @@ def _ar_noise(rng, shape, rho, white_frac):
 
 
 def emulate_video(clip: MotionClip, cfg: VideoNoiseConfig | None = None, seed: int = 0) -> MotionClip:
-    """What a monocular tracker would output for ``clip`` (§5, stages 1-9). ``meta["video_noise"]`` records the
+    """What a monocular tracker would output for ``clip``. ``meta["video_noise"]`` records the
     per-clip draws (camera, fps, swaps, drops); the clip's source becomes ``video``."""
     cfg = cfg or VideoNoiseConfig.default()
     rng = np.random.default_rng(seed)

@@ -2,9 +2,9 @@
 
 1. :func:`scale_targets`: GMR-style per-segment scaling of a :class:`~ntp_lite.motion.MotionClip` to the robot
    (legs and root by s_leg from median bone lengths, lateral hip offset, torso / upper-arm / forearm factors,
-   ground at the toe-pitch height), resampled to 50 Hz (§6.3).
-2. :meth:`Retargeter.per_frame_ik`: damped least squares per frame, warm-started from the previous frame (§6.4).
-3. :meth:`Retargeter.optimize`: the paper's trajectory optimisation (§6.5), Gauss-Newton / Levenberg-Marquardt over
+   ground at the toe-pitch height), resampled to 50 Hz.
+2. :meth:`Retargeter.per_frame_ik`: damped least squares per frame, warm-started from the previous frame.
+3. :meth:`Retargeter.optimize`: the paper's trajectory optimisation, Gauss-Newton / Levenberg-Marquardt over
    the stacked trajectory (q_t, qdot_t) with a banded normal matrix (``scipy.linalg.solveh_banded``):
 
        min  sum_t sum_k w_k |FK_k(q_t) - p_k,t|^2  + orientation terms + foot contact terms
@@ -15,8 +15,8 @@
    in **reduced coordinates** (floating base + the 20 actuated joints): Pinocchio's MJCF parser drops the
    tarsus = c0 - knee equality, so :meth:`Retargeter.expand` writes the tarsus and Jacobians fold
    J_knee <- J_knee - J_tarsus. Limits come from MuJoCo's ``jnt_range`` (``ntp_lite.pinocchio_io``).
-4. :func:`observations`: the SPEC §5 observation from the retargeted kinematics (§6.7), and :func:`run` /
-   :func:`run_cli` write obs-only episodes through ``ntp_lite.dataset.generate`` with the cost filter (§6.8).
+4. :func:`observations`: the observation (``ntp_lite.layout``) from the retargeted kinematics, and :func:`run` /
+   :func:`run_cli` write obs-only episodes through ``ntp_lite.dataset.generate`` with the cost filter.
 
 Keypoint error = distance between a robot point and its scaled human target, over the 10 tracked points (hips,
 ankles -> toe-pitch joints, shoulders, elbows, wrists -> hand sites) and valid frames.

@@ -9,9 +9,9 @@ from ntp_lite.retarget.solver import Retargeter, RetargetError
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Observations (§6.7)
+# Observations
 def observations(rt: Retargeter, Q: np.ndarray, V: np.ndarray, window_s: float = 1.0) -> np.ndarray:
-    """(T, 49) SPEC §5 observations of a retargeted trajectory.
+    """(T, 49) observation (``ntp_lite.layout``)s of a retargeted trajectory.
 
     command: base velocity in the heading frame (vx, vy) and yaw rate, averaged over a centred window of
     ``window_s`` (about one stride); gyro: base angular velocity (base frame, = the angular part of the twist);

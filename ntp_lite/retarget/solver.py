@@ -15,7 +15,7 @@ from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import KP, MotionClip, repair_lr_swaps, resample
 from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
 
-#: Robot points tracked, with the human keypoint each follows (§6.2). Joint names = joint origins; others = sites.
+#: Robot points tracked, with the human keypoint each follows. Joint names = joint origins; others = sites.
 TRACKED: tuple[tuple[str, str], ...] = (
     ("left_hip_pitch", "l_hip"),
     ("right_hip_pitch", "r_hip"),
@@ -30,7 +30,7 @@ TRACKED: tuple[tuple[str, str], ...] = (
 )
 LEG_POINTS = (0, 1, 2, 3)
 ARM_POINTS = (4, 5, 6, 7, 8, 9)
-#: Joint velocity limits [rad/s] by joint type (§6.1; toes: kit choice 6).
+#: Joint velocity limits [rad/s] by joint type (toes: kit choice 6).
 VELOCITY_LIMITS = {
     "hip_roll": 4.58,
     "hip_yaw": 7.33,
@@ -61,7 +61,7 @@ class RetargetError(NtpLiteError, RuntimeError):
 
 @dataclass(frozen=True)
 class RetargetConfig(Presets):
-    """Weights and solver settings (§6.2, §6.5; kit choices). Weights multiply squared residuals.
+    """Weights and solver settings (kit choices). Weights multiply squared residuals.
 
     w_points: weights of the 10 :data:`TRACKED` points; w_torso_yaw / w_torso_tilt: torso heading and upright;
     w_foot_yaw: foot heading from heel -> toe; w_foot_flat: stance foot flat; w_foot_swing: swing-foot roll/pitch
@@ -75,7 +75,7 @@ class RetargetConfig(Presets):
     video_robust_m / video_lam_a / video_fix_swaps: the same for clips whose source is ``video`` (robust loss,
     stronger qdot smoothing, left/right label repair); max_root_speed [m/s]: slow clips down whose scaled pelvis
     speed is higher (0 = off, time is not rescaled, as in the paper); mocap_max_error_m: MoCap filter (mean
-    keypoint error); video_max_error_m / video_max_cost: video filter caps (normalised cost, §6.8).
+    keypoint error); video_max_error_m / video_max_cost: video filter caps (normalised cost).
     """
 
     fps: float = 50.0
@@ -137,7 +137,7 @@ class RetargetConfig(Presets):
 # ---------------------------------------------------------------------------------------------------------------
 @dataclass
 class Targets:
-    """Scaled human targets at 50 Hz (§6.3). points (T, 10, 3) [m] for :data:`TRACKED`; point_valid (T, 10);
+    """Scaled human targets at 50 Hz. points (T, 10, 3) [m] for :data:`TRACKED`; point_valid (T, 10);
     torso_yaw (T,) [rad]; foot_yaw (T, 2) [rad]; contact (T, 2); scales: the per-clip factors."""
 
     points: np.ndarray
@@ -187,7 +187,7 @@ def _pin_stance(p: np.ndarray, contact: np.ndarray, ramp: int) -> np.ndarray:
 
 
 def scale_targets(clip: MotionClip, fps: float = 50.0, fix_swaps: bool = False) -> Targets:
-    """Per-segment scaling of ``clip`` to the robot, resampled to ``fps`` (§6.3; factors from median lengths).
+    """Per-segment scaling of ``clip`` to the robot, resampled to ``fps`` (factors from median lengths).
     ``fix_swaps``: repair left/right leg label swaps first (:func:`ntp_lite.motion.repair_lr_swaps`, video)."""
     c = clip.full()
     n_swaps = 0
@@ -237,7 +237,7 @@ def scale_targets(clip: MotionClip, fps: float = 50.0, fix_swaps: bool = False) 
     for i in (
         0,
         1,
-    ):  # stance: the ankle target stays put at mid-stance, at the toe-pitch height (§6.5 contact)
+    ):  # stance: the ankle target stays put at mid-stance, at the toe-pitch height
         out[:, 2 + i] = _pin_stance(out[:, 2 + i], contact[:, i], ramp=max(1, int(round(0.06 * fps))))
     hipmid_s = s_leg * hipmid + np.array([0, 0, dz])
     # upper body: torso, upper arm, forearm factors
@@ -417,7 +417,7 @@ class Retargeter:
         self.c0 = np.array([TARSUS_C0, -TARSUS_C0])
         self.red_cols = np.r_[np.arange(6), self.act_v]
         lo, hi = m.lowerPositionLimit[self.act_q].copy(), m.upperPositionLimit[self.act_q].copy()
-        for i, s in enumerate(("left", "right")):  # effective knee range through tarsus = c0 - knee (§5.3)
+        for i, s in enumerate(("left", "right")):  # effective knee range through tarsus = c0 - knee
             k = ACTUATED_JOINTS.index(f"{s}_knee")
             tl, th = m.lowerPositionLimit[self.tars_q[i]], m.upperPositionLimit[self.tars_q[i]]
             lo[k], hi[k] = max(lo[k], self.c0[i] - th), min(hi[k], self.c0[i] - tl)
@@ -603,7 +603,7 @@ class Retargeter:
         out["J"] = J
         return out
 
-    # -- per-frame IK (warm start, §6.4) -----------------------------------------------------------------------
+    # -- per-frame IK (warm start) -----------------------------------------------------------------------
     def initial_q(self, tg: Targets) -> np.ndarray:
         """(T, nq) nominal standing pose under the hip-midpoint target, yawed to the target heading."""
         T = tg.n_frames
@@ -655,7 +655,7 @@ class Retargeter:
         V[1:-1] = 0.5 * (D[:-1] + D[1:])
         return V
 
-    # -- trajectory optimisation (§6.5) -------------------------------------------------------------------------
+    # -- trajectory optimisation -------------------------------------------------------------------------
     def traj_terms(self, Q, V, tg, jac: bool = True, robust: float = 0.0, rw=None, lam_a: float | None = None):
         """All residual groups of the trajectory problem.
 
@@ -788,7 +788,7 @@ class Retargeter:
         return RetargetResult(q=Q, qd=V, points=tt["pts"], targets=tg, metrics=metrics, q_ik=Q_ik)
 
     def metrics(self, Q, V, tg, pts, mids, total_cost) -> dict:
-        """QA metrics of §7 for a retargeted clip."""
+        """QA metrics for a retargeted clip."""
         T, dt = len(Q), 1.0 / self.cfg.fps
         err = np.linalg.norm(pts - tg.points, axis=2)
         m = tg.point_valid

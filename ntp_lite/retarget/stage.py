@@ -86,7 +86,7 @@ def source_clip(
 
 
 def keep_clip(metrics: dict, source: str, cfg: RetargetConfig) -> bool:
-    """The paper's filter by optimisation cost (§6.8). MoCap / synthetic: mean keypoint error <= cap and no
+    """The paper's filter by optimisation cost. MoCap / synthetic: mean keypoint error <= cap and no
     bound violations. Video: normalised cost <= ``video_max_cost`` and error <= ``video_max_error_m``."""
     err = metrics["mean_keypoint_error_cm"] / 100
     if not np.isfinite(err):
@@ -209,7 +209,7 @@ def run(
     progress: bool = False,
 ) -> dict:
     """Retarget ``run_cfg.clips`` clips of ``run_cfg.source`` into an obs-only dataset under ``out``; returns the
-    metrics dict of the CLI (SPEC §6) plus per-source statistics. File sources retarget the one file."""
+    metrics dict of the CLI plus per-source statistics. File sources retarget the one file."""
     from ntp_lite.dataset import generate
 
     out = Path(out)
