@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.ntp_lite-installed
 export PATH := $(abspath $(VENV))/bin:$(PATH)
 export MUJOCO_GL ?= egl
 
-.PHONY: venv reproduce test lint bench book clean
+.PHONY: venv reproduce test lint bench book media clean
 
 $(STAMP): environment/requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (set PYTHON=...)"; exit 1; }
@@ -34,6 +34,10 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m ntp_lite bench all
+
+## the README's picture: teacher and shipped student walking side by side
+media: $(STAMP)
+	$(PY) -c "from ntp_lite.notebook import walk_gif; print(walk_gif('notebooks/media/walk.gif'))"
 
 ## every notebook executed and rendered to HTML with its outputs under runs/book/ (BOOK_TINY=0: default preset)
 BOOK_TINY ?= 1
