@@ -27,18 +27,8 @@ STAGES: dict[str, tuple[str, str]] = {
 }
 
 
-class StageNotBuilt(RuntimeError):
-    pass
-
-
 def load_stage(name: str):
-    module, _ = STAGES[name]
-    try:
-        return importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name == module:
-            raise StageNotBuilt(f"stage {name!r} is not built yet (no module {module})") from None
-        raise
+    return importlib.import_module(STAGES[name][0])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,18 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="config preset (default: tiny when NTP_LITE_TINY=1, else default)")
         p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
         p.add_argument("--out", default="runs", help="output folder for artifacts (default runs/)")
-        try:
-            load_stage(name).add_cli_arguments(p)
-        except StageNotBuilt:
-            p.set_defaults(_not_built=True)
+        load_stage(name).add_cli_arguments(p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "_not_built", False):
-        print(f"ntp_lite: stage {args.stage!r} is not built yet", file=sys.stderr)
-        return 2
     metrics = load_stage(args.stage).run_cli(args)
     print(json.dumps(metrics, sort_keys=True, default=str))
     return 0

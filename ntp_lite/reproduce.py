@@ -1,9 +1,8 @@
-"""``python -m ntp_lite reproduce --preset P``: every built stage of the pipeline, end to end.
+"""``python -m ntp_lite reproduce --preset P``: every stage of the pipeline, end to end.
 
 Stages run through the same ``run_cli`` functions as the individual subcommands (one way to do each thing), in
 pipeline order. Each stage's metrics are written to ``<out>/results.json`` as soon as it finishes, and
-``<out>/results.md`` holds the results table (paper number beside the kit's). A stage whose module is not built yet
-stops the run with a message naming every missing stage; nothing is invented in its place.
+``<out>/results.md`` holds the results table (paper number beside the kit's) and the scenario table.
 """
 
 from __future__ import annotations
@@ -12,7 +11,7 @@ import json
 import time
 from pathlib import Path
 
-from ntp_lite.cli import StageNotBuilt, build_parser, load_stage
+from ntp_lite.cli import build_parser, load_stage
 from ntp_lite.config import atomic_write_text, preset_name
 
 
@@ -39,17 +38,6 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, str, list[str]]]
 SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  # beyond the protocol
 
 
-def missing_stages(plan) -> list[str]:
-    missing = []
-    for _, stage, _ in plan:
-        try:
-            load_stage(stage)
-        except StageNotBuilt:
-            if stage not in missing:
-                missing.append(stage)
-    return missing
-
-
 def _fill(argv: list[str], results: dict) -> list[str]:
     out = []
     for a in argv:
@@ -65,24 +53,15 @@ def reproduce(preset: str | None, seed: int, out: str | Path) -> dict:
     preset = preset_name(preset)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    plan = _plan(preset, seed, out)
-    missing = missing_stages(plan)
     results: dict = {}
     parser = build_parser()
-    for key, stage, argv in plan:
-        if stage in missing:
-            break
+    for key, stage, argv in _plan(preset, seed, out):
         t0 = time.perf_counter()
         args = parser.parse_args([stage, *_fill(argv, results)])
         results[key] = {**load_stage(stage).run_cli(args), "wall_s": round(time.perf_counter() - t0, 1)}
         atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True, default=str) + "\n")
         print(f"[reproduce] {key}: {json.dumps(results[key], default=str)}", flush=True)
-    report = {"preset": preset, "results": str(out / "results.json"), **write_report(out, results, preset)}
-    if missing:
-        msg = f"stopped: stages not built yet: {', '.join(missing)}"
-        print(f"[reproduce] {msg}", flush=True)
-        report["not_built"] = missing
-    return report
+    return {"preset": preset, "results": str(out / "results.json"), **write_report(out, results, preset)}
 
 
 # (results key, metric, label, paper's number or target) — the rows of the results table
@@ -193,10 +172,4 @@ def add_cli_arguments(parser) -> None:
 
 
 def run_cli(args) -> dict:
-    report = reproduce(args.preset, args.seed, args.out)
-    if report.get("not_built"):
-        import sys
-
-        print(json.dumps(report, sort_keys=True))
-        sys.exit(3)
-    return report
+    return reproduce(args.preset, args.seed, args.out)

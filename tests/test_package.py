@@ -128,7 +128,7 @@ def test_every_kit_error_shares_one_base():
         errors += [c for _, c in inspect.getmembers(m, inspect.isclass)
                    if issubclass(c, Exception) and c.__module__ == m.__name__]
     assert len(errors) >= 9, errors
-    stray = [c.__name__ for c in errors if not issubclass(c, NtpLiteError) and c.__name__ != "StageNotBuilt"]
+    stray = [c.__name__ for c in errors if not issubclass(c, NtpLiteError)]
     assert not stray, f"kit errors without the NtpLiteError base: {stray}"
 
 

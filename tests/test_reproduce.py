@@ -1,14 +1,13 @@
-"""The main job's driver: every stage of the tiny preset end to end, and a clear stop at unbuilt stages."""
+"""The main job's driver: every stage of the tiny preset end to end, with its report."""
 
 import json
 
-from ntp_lite import cli, reproduce
+from ntp_lite import reproduce
 
 
 def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     report = reproduce.reproduce("tiny", 0, tmp_path / "run")
-    assert "not_built" not in report
     results = json.loads((tmp_path / "run" / "results.json").read_text())
     assert set(results) == {key for key, _, _ in reproduce._plan("tiny", 0, tmp_path)}
     assert results["robot"]["nu"] == 20
@@ -24,15 +23,3 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
         assert [c["cell"] for c in results[f"scenario_{sc}_teacher"]["cells"]] == [
             c["cell"] for c in results[f"scenario_{sc}_student"]["cells"]]
     assert all((tmp_path / "run" / f).exists() or f.startswith("/") for f in report["figures"])
-
-
-def test_reproduce_names_stages_not_built(tmp_path, monkeypatch, capsys):
-    monkeypatch.setitem(cli.STAGES, "train", ("ntp_lite.no_such_stage", "missing"))
-    plan = reproduce._plan("tiny", 0, tmp_path)
-    assert reproduce.missing_stages(plan) == ["train"]
-    monkeypatch.setattr(reproduce, "_plan", lambda p, s, o: [("robot", "robot", ["--out", str(o)]),
-                                                             ("train", "train", [])])
-    report = reproduce.reproduce("tiny", 0, tmp_path)
-    assert report["not_built"] == ["train"]
-    assert "stages not built yet: train" in capsys.readouterr().out
-    assert cli.main(["train"]) == 2
