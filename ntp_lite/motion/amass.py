@@ -12,8 +12,10 @@ from ntp_lite.motion.clip import (
     KP,
     MotionClip,
     MotionError,
+    _add_heels,
     _check_leg,
     _file_meta,
+    _ground,
     canonicalize,
     estimate_contact,
 )
@@ -134,17 +136,9 @@ def load_amass(path: str | Path, trusted: bool = False, height: float = 1.72) ->
     valid = np.zeros((T, len(KEYPOINTS)), bool)
     for j, kp in _SMPL_TO_KP.items():
         pos[:, KP[kp]], valid[:, KP[kp]] = J[:, j], True
-    for s in "lr":
-        a, t = pos[:, KP[f"{s}_ankle"]], pos[:, KP[f"{s}_toe"]]
-        d = (a - t) * np.array([1, 1, 0])
-        pos[:, KP[f"{s}_heel"]] = a + 0.35 * d
-        pos[:, KP[f"{s}_heel"], 2] = t[:, 2]
-        valid[:, KP[f"{s}_heel"]] = True
+    _add_heels(pos, valid)
     _check_leg(pos, path)
-    low = np.minimum(
-        pos[:, [KP["l_heel"], KP["l_toe"]], 2].min(1), pos[:, [KP["r_heel"], KP["r_toe"]], 2].min(1)
-    )
-    pos[..., 2] -= np.percentile(low, 5)
+    _ground(pos)
     clip = MotionClip(
         pos=pos,
         names=list(KEYPOINTS),

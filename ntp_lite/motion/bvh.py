@@ -11,9 +11,11 @@ from ntp_lite.motion.clip import (
     KP,
     MotionClip,
     MotionError,
+    _add_heels,
     _check_leg,
     _euler,
     _file_meta,
+    _ground,
     canonicalize,
     estimate_contact,
 )
@@ -167,19 +169,12 @@ def load_bvh(path: str | Path, unit: str | float = "auto", up: str = "y") -> Mot
     scale = BVH_UNITS[unit] if isinstance(unit, str) else float(unit)
     pos = pos * scale
     _check_leg(pos, path)
-    for s in "lr":  # heel: behind the ankle on the toe's sole level
-        a, t = pos[:, KP[f"{s}_ankle"]], pos[:, KP[f"{s}_toe"]]
+    for s in "lr":  # a skeleton without toes gets one ahead of and below the ankle
         if not valid[0, KP[f"{s}_toe"]]:
-            t = a + np.array([0.13, 0, -0.06])
-            pos[:, KP[f"{s}_toe"]], valid[:, KP[f"{s}_toe"]] = t, True
-        d = (a - t) * np.array([1, 1, 0])
-        pos[:, KP[f"{s}_heel"]] = a + 0.35 * d + np.array([0, 0, 0]) * 0
-        pos[:, KP[f"{s}_heel"], 2] = t[:, 2]
-        valid[:, KP[f"{s}_heel"]] = True
-    low = np.minimum(
-        pos[:, [KP["l_heel"], KP["l_toe"]], 2].min(1), pos[:, [KP["r_heel"], KP["r_toe"]], 2].min(1)
-    )
-    pos[..., 2] -= np.percentile(low, 5)
+            pos[:, KP[f"{s}_toe"]] = pos[:, KP[f"{s}_ankle"]] + np.array([0.13, 0, -0.06])
+            valid[:, KP[f"{s}_toe"]] = True
+    _add_heels(pos, valid)
+    _ground(pos)
     clip = MotionClip(
         pos=pos,
         names=list(KEYPOINTS),

@@ -196,6 +196,22 @@ def _file_meta(path: Path, licence: str, **extra) -> dict:
     }
 
 
+def _add_heels(pos: np.ndarray, valid: np.ndarray) -> None:
+    """Heels, in place: behind each ankle (0.35 of the toe-to-ankle offset, horizontally) at the toe's sole level."""
+    for s in "lr":
+        a, t = pos[:, KP[f"{s}_ankle"]], pos[:, KP[f"{s}_toe"]]
+        d = (a - t) * np.array([1, 1, 0])
+        pos[:, KP[f"{s}_heel"]] = a + 0.35 * d
+        pos[:, KP[f"{s}_heel"], 2] = t[:, 2]
+        valid[:, KP[f"{s}_heel"]] = True
+
+
+def _ground(pos: np.ndarray) -> None:
+    """Shift z in place so the 5th percentile of the lowest heel/toe point per frame is the floor (z = 0)."""
+    low = pos[:, [KP["l_heel"], KP["l_toe"], KP["r_heel"], KP["r_toe"]], 2].min(axis=1)
+    pos[..., 2] -= np.percentile(low, 5)
+
+
 def _check_leg(pos: np.ndarray, path, where: str = "units") -> float:
     leg = np.median(np.linalg.norm(pos[:, KP["l_hip"]] - pos[:, KP["l_ankle"]], axis=1))
     if not (0.6 <= leg <= 1.1):
@@ -203,8 +219,6 @@ def _check_leg(pos: np.ndarray, path, where: str = "units") -> float:
             path, where, f"hip-to-ankle length {leg:.3f} m is outside [0.6, 1.1] m: wrong units?"
         )
     return float(leg)
-
-
 
 
 def repair_lr_swaps(clip: MotionClip, margin: float = 0.8) -> MotionClip:

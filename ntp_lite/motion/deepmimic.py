@@ -8,7 +8,16 @@ from pathlib import Path
 import numpy as np
 
 from ntp_lite.geometry import quat_wxyz_to_mat, rz
-from ntp_lite.motion.clip import KEYPOINTS, KP, MotionClip, MotionError, _file_meta, canonicalize, estimate_contact
+from ntp_lite.motion.clip import (
+    KEYPOINTS,
+    KP,
+    MotionClip,
+    MotionError,
+    _file_meta,
+    _ground,
+    canonicalize,
+    estimate_contact,
+)
 
 # ---------------------------------------------------------------------------------------------------------------
 # DeepMimic clips in pybullet_data
@@ -75,9 +84,7 @@ def load_deepmimic(name_or_path: str | Path = "walk", strides: int = 4) -> Motio
     pos = _deepmimic_fk(tiled)
     # DeepMimic (x fwd, y up, z right) -> kit (x fwd, y left, z up): (x, y, z) -> (x, -z, y)
     pos = np.stack([pos[..., 0], -pos[..., 2], pos[..., 1]], -1)
-    low = np.minimum(pos[:, KP["l_heel"], 2], pos[:, KP["l_toe"], 2])
-    low = np.minimum(low, np.minimum(pos[:, KP["r_heel"], 2], pos[:, KP["r_toe"], 2]))
-    pos[..., 2] -= np.percentile(low, 5)
+    _ground(pos)
     label = str(name_or_path) if str(name_or_path) in DEEPMIMIC_CLIPS else Path(path).stem
     clip = MotionClip(
         pos=pos,
