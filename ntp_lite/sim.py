@@ -94,6 +94,12 @@ def state_ok(data: mujoco.MjData) -> bool:
     return not warn and bool(np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)))
 
 
+def joint_ranges(model: mujoco.MjModel, idx: Indices) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) [rad] of the actuated joints in action order: the bounds actions are clipped to."""
+    jnt = [model.jnt_qposadr.tolist().index(a) for a in idx.act_qpos]
+    return model.jnt_range[jnt, 0].astype(np.float64), model.jnt_range[jnt, 1].astype(np.float64)
+
+
 def filter_alpha(config: EnvConfig) -> float:
     """Per-step gain of the command low-pass: c ← c + α·(c_raw − c), α = 1 − exp(−dt/τ) (1 without a filter)."""
     return 1.0 - np.exp(-config.control_dt / config.command_tau) if config.command_tau > 0 else 1.0
@@ -111,10 +117,9 @@ class DigitEnv(gym.Env):
         self.data = mujoco.MjData(self.model)
         self.idx = Indices.of(self.model)
         self.render_mode = render_mode
-        lo = self.model.jnt_range[[self.model.jnt_qposadr.tolist().index(a) for a in self.idx.act_qpos], 0]
-        hi = self.model.jnt_range[[self.model.jnt_qposadr.tolist().index(a) for a in self.idx.act_qpos], 1]
-        self.action_low, self.action_high = lo.astype(np.float64), hi.astype(np.float64)
-        self.action_space = gym.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
+        self.action_low, self.action_high = joint_ranges(self.model, self.idx)
+        self.action_space = gym.spaces.Box(self.action_low.astype(np.float32), self.action_high.astype(np.float32),
+                                           dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
         self._renderer = None
         self._alpha = filter_alpha(self.config)

@@ -28,7 +28,7 @@ from dm_env import specs
 
 from ntp_lite.layout import ACTION_DIM, OBS_DIM
 from ntp_lite.robot import Indices, build_model
-from ntp_lite.sim import EnvConfig, fallen, filter_alpha, observe, state_ok
+from ntp_lite.sim import EnvConfig, fallen, filter_alpha, joint_ranges, observe, state_ok
 
 TASKS = ("walk",)
 
@@ -67,20 +67,14 @@ class Walk(control.Task):
         mujoco.mj_forward(model, data)
         self.command = self.command_raw.copy() if self.command_settled else np.zeros(3)
         self._push, self._push_steps = np.zeros(3), 0
+        self._low, self._high = joint_ranges(model, self.idx)
 
     def action_spec(self, physics: Physics) -> specs.BoundedArray:
-        lo, hi = self._ranges(physics)
+        lo, hi = joint_ranges(physics.model.ptr, self.idx or Indices.of(physics.model.ptr))
         return specs.BoundedArray((ACTION_DIM,), np.float64, lo, hi, name="joint_position_targets")
 
-    def _ranges(self, physics: Physics):
-        model = physics.model.ptr
-        idx = self.idx or Indices.of(model)
-        jnt = [model.jnt_qposadr.tolist().index(a) for a in idx.act_qpos]
-        return model.jnt_range[jnt, 0].copy(), model.jnt_range[jnt, 1].copy()
-
     def before_step(self, action, physics: Physics) -> None:
-        lo, hi = self._ranges(physics)
-        a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), lo, hi)
+        a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), self._low, self._high)
         data = physics.data.ptr
         data.ctrl[:] = a if np.all(np.isfinite(a)) else data.ctrl
         self.command = self.command + self._alpha * (self.command_raw - self.command)
