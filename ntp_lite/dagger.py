@@ -104,9 +104,10 @@ def run(cfg: TrainConfig, datasets, workdir: str | Path, dcfg: DaggerConfig | No
         g = generate(root, maker, dcfg.episodes, seed=seed * 1000 + r, keep_falls=True, jobs=jobs,
                      shard_size=dcfg.rollout.shard_size, progress=bool(progress),
                      config={"dagger": to_dict(dcfg), "round": r, "student_sha256": maker.sha256})
-        data.append(open_dataset(root))
+        collected = open_dataset(root)
+        data.append(collected)
         result = train(cfg, data, workdir / f"round{r}" / "train", progress=progress)
         rows.append({"round": r, "checkpoint": result.checkpoint, "val_prediction_error": result.val_prediction_error,
                      "student_fall_rate": g.fall_rate, "student_falls": g.falls, "episodes": g.attempted,
-                     "frames_added": int(sum(len(e.obs) for e in open_dataset(root).episodes))})
+                     "frames_added": int(collected.num_frames)})
     return result, rows

@@ -542,14 +542,12 @@ def run_cli(args) -> dict:
     if args.scenario == "protocol":
         np.savez(out / f"{stem}.npz", commands=res.commands, errors=res.errors, fell=res.fell)
     table = res.table()
-    if args.scenario == "gait":
-        table = pd.concat([table, res.gait().drop(columns="cell")], axis=1)
-    table.to_csv(out / f"{stem}.csv", index=False)
+    gait = res.gait().drop(columns="cell") if args.scenario == "gait" else None
+    (table if gait is None else pd.concat([table, gait], axis=1)).to_csv(out / f"{stem}.csv", index=False)
     metrics = {**res.summary(cfg.bootstrap, args.seed), "policy": args.policy, "scenario": args.scenario,
                "table": str(out / f"{stem}.csv")}
     if args.scenario != "protocol":
         metrics["cells"] = res.cells(cfg.bootstrap, args.seed).to_dict(orient="records")
-    if args.scenario == "gait":
-        g = res.gait().drop(columns="cell")
-        metrics["gait"] = {k: (None if pd.isna(v) else float(v)) for k, v in g.mean(numeric_only=True).items()}
+    if gait is not None:
+        metrics["gait"] = {k: (None if pd.isna(v) else float(v)) for k, v in gait.mean(numeric_only=True).items()}
     return metrics
