@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -219,6 +220,36 @@ def test_filter_and_config():
         R.RetargetConfig(w_points=(1.0,))
     with pytest.raises(ConfigError, match="source"):
         R.RetargetRunConfig(source="kinect")
+
+
+def test_a_new_motion_source_is_one_register_call(tmp_path):
+    from ntp_lite.dataset import open_dataset
+
+    def one_walk(request):  # any loader returning (clip, clean clip or None)
+        return M.gait_clip(request)
+
+    src = M.register(M.MotionSource("unit_test_walks", task="mocap", make=one_walk, clips=1))
+    try:
+        cfg = dataclasses.replace(R.RetargetRunConfig.tiny(), source=src.name, clip_seconds=2.0)
+        out = R.run(cfg, tmp_path, seed=0)
+        assert out["clips"] == 1  # capped by the source's fixed clip count
+        ds = open_dataset(out["dataset"])
+        assert [ep.task for ep in ds] == ["mocap"] * out["kept"]
+        from ntp_lite.cli import build_parser
+
+        assert build_parser().parse_args(["retarget", "--source", src.name]).source == src.name  # the CLI's choices
+        with pytest.raises(ValueError, match="twice"):
+            M.register(src)
+    finally:
+        del M.SOURCES[src.name]
+    with pytest.raises(ValueError, match="task"):
+        M.register(M.MotionSource("unit_test_bad", task="dance", make=one_walk))
+    with pytest.raises(ConfigError, match="unknown motion source 'kinect'.*synthetic"):
+        M.clip_for("kinect", M.ClipRequest(0, 2.0))
+    with pytest.raises(ConfigError, match="--path"):
+        M.clip_for("bvh", M.ClipRequest(0, 2.0))
+    assert {s.name for s in M.SOURCES.values() if s.noisy} == {"video", "phalp"}
+    assert {s.name for s in M.SOURCES.values() if s.from_file} == {"bvh", "amass", "phalp"}
 
 
 def _front_matter(text):

@@ -16,6 +16,7 @@ import json
 import numpy as np
 
 from ntp_lite import retarget as R
+from ntp_lite.motion import ClipRequest, clip_for
 
 
 def main() -> None:
@@ -33,7 +34,7 @@ def main() -> None:
     recs = []
     for i in range(a.clips):
         seed = a.seed + i
-        clip, clean = R.source_clip("video", seed, a.seconds)
+        clip, clean = clip_for("video", ClipRequest(seed, a.seconds))
         ep, rec = R.make_episode_from(rt, clip, "video", seed, clean)
         recs.append(rec)
         print(json.dumps({k: rec.get(k) for k in ("seed", "cost_normalised", "mean_keypoint_error_cm",

@@ -12,8 +12,9 @@
 Frame convention of every clip: right-handed, z up, metres; x is the initial walking direction where known.
 """
 
-# one module per source (deepmimic, synthetic, bvh, amass, phalp, video) over the clip type (clip); this package
-# re-exports their API
+# one module per source (deepmimic, synthetic, bvh, amass, phalp, video) over the clip type (clip), each registering
+# itself in the source registry (sources) when imported: a new source is one module + one import line here. This
+# package re-exports their API
 from ntp_lite.motion.amass import (  # noqa: F401
     _SMPL_TO_KP,
     SMPL_PARENTS,
@@ -49,10 +50,19 @@ from ntp_lite.motion.phalp import (  # noqa: F401
     _OP25,
     load_phalp,
 )
+from ntp_lite.motion.sources import (  # noqa: F401
+    SOURCES,
+    ClipRequest,
+    MotionSource,
+    clip_for,
+    get_source,
+    register,
+)
 from ntp_lite.motion.synthetic import (  # noqa: F401
     GAIT_KINDS,
     SCHWARTZ_REFERENCE,
     GaitConfig,
+    gait_clip,
     normative_angles,
     synthesize_gait,
 )

@@ -19,6 +19,7 @@ from ntp_lite.motion.clip import (
     canonicalize,
     estimate_contact,
 )
+from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
 # ---------------------------------------------------------------------------------------------------------------
 # AMASS .npz
@@ -153,3 +154,8 @@ def load_amass(path: str | Path, trusted: bool = False, height: float = 1.72) ->
     return clip
 
 
+def _amass_clip(request: ClipRequest) -> tuple[MotionClip, None]:
+    return load_amass(request.path, trusted=request.trusted), None
+
+
+register(MotionSource("amass", task="mocap", make=_amass_clip, from_file=True))

@@ -19,6 +19,7 @@ from ntp_lite.motion.clip import (
     canonicalize,
     estimate_contact,
 )
+from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
 # ---------------------------------------------------------------------------------------------------------------
 # BVH
@@ -189,3 +190,8 @@ def load_bvh(path: str | Path, unit: str | float = "auto", up: str = "y") -> Mot
     return clip
 
 
+def _bvh_clip(request: ClipRequest) -> tuple[MotionClip, None]:
+    return load_bvh(request.path), None
+
+
+register(MotionSource("bvh", task="mocap", make=_bvh_clip, from_file=True))

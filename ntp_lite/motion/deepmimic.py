@@ -18,6 +18,7 @@ from ntp_lite.motion.clip import (
     canonicalize,
     estimate_contact,
 )
+from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
 # ---------------------------------------------------------------------------------------------------------------
 # DeepMimic clips in pybullet_data
@@ -155,3 +156,11 @@ def _deepmimic_fk(frames: np.ndarray) -> np.ndarray:
     return out
 
 
+def _deepmimic_clip(request: ClipRequest) -> tuple[MotionClip, None]:
+    """The ``deepmimic`` source: clip ``index`` of :data:`DEEPMIMIC_CLIPS`, tiled to at least ``seconds``."""
+    name = DEEPMIMIC_CLIPS[request.index % len(DEEPMIMIC_CLIPS)]
+    strides = max(1, int(np.ceil(request.seconds / load_deepmimic(name, strides=1).duration)))
+    return load_deepmimic(name, strides=strides), None
+
+
+register(MotionSource("deepmimic", task="mocap", make=_deepmimic_clip, clips=len(DEEPMIMIC_CLIPS)))

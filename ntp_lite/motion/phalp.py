@@ -17,6 +17,7 @@ from ntp_lite.motion.clip import (
     canonicalize,
     estimate_contact,
 )
+from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
 # ---------------------------------------------------------------------------------------------------------------
 # PHALP / 4D-Humans .pkl
@@ -155,3 +156,8 @@ def _gravity_align(pos, valid, path):
     return out
 
 
+def _phalp_clip(request: ClipRequest) -> tuple[MotionClip, None]:
+    return load_phalp(request.path, trusted=request.trusted), None
+
+
+register(MotionSource("phalp", task="video", make=_phalp_clip, noisy=True, from_file=True))

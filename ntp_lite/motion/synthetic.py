@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -9,6 +10,7 @@ import numpy as np
 from ntp_lite.config import ConfigError, Presets
 from ntp_lite.geometry import rodrigues, rx, ry, rz
 from ntp_lite.motion.clip import GRAVITY, KEYPOINTS, KP, MotionClip, MotionError, canonicalize
+from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
 # ---------------------------------------------------------------------------------------------------------------
 # Synthetic contact-consistent gait
@@ -704,3 +706,10 @@ def _standing(sub, T, dt, rng):
     return out, np.ones((T, 2), bool)
 
 
+def gait_clip(request: ClipRequest) -> tuple[MotionClip, None]:
+    """The ``synthetic`` source: one default-distribution gait of ``request.seconds`` for ``request.seed``."""
+    cfg = dataclasses.replace(GaitConfig.default(), duration_s=request.seconds)
+    return synthesize_gait(cfg, seed=request.seed), None
+
+
+register(MotionSource("synthetic", task="synthetic", make=gait_clip))

@@ -10,6 +10,8 @@ import numpy as np
 from ntp_lite.config import ConfigError, Presets
 from ntp_lite.geometry import rodrigues
 from ntp_lite.motion.clip import _LR_PAIRS, KP, MotionClip, resample
+from ntp_lite.motion.sources import ClipRequest, MotionSource, register
+from ntp_lite.motion.synthetic import gait_clip
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -182,3 +184,10 @@ def emulate_video(clip: MotionClip, cfg: VideoNoiseConfig | None = None, seed: i
     )
 
 
+def _video_clip(request: ClipRequest) -> tuple[MotionClip, MotionClip]:
+    """The ``video`` source: a synthetic gait seen through the emulated video reconstruction (and the clean gait)."""
+    clean, _ = gait_clip(request)
+    return emulate_video(clean, VideoNoiseConfig.default(), seed=request.seed + 1), clean
+
+
+register(MotionSource("video", task="video", make=_video_clip, noisy=True))

@@ -31,7 +31,6 @@ from ntp_lite.retarget.observe import (  # noqa: F401
 from ntp_lite.retarget.solver import (  # noqa: F401
     ARM_POINTS,
     LEG_POINTS,
-    SOURCES,
     TOE_HEIGHT,
     TRACKED,
     VELOCITY_LIMITS,
@@ -54,7 +53,5 @@ from ntp_lite.retarget.stage import (  # noqa: F401
     make_episode_from,
     run,
     run_cli,
-    source_clip,
     summarize,
-    task_of,
 )

@@ -43,7 +43,6 @@ VELOCITY_LIMITS = {
     "shoulder_yaw": 7.33,
     "elbow": 4.58,
 }
-SOURCES = ("synthetic", "deepmimic", "bvh", "amass", "phalp", "video")
 TOE_HEIGHT = 0.066  # toe-pitch joint above the sole [m]
 # Digit segment lengths (nominal; robot.py tables): hip-pitch -> shoulder-roll height, shoulder -> elbow -> hand.
 _DIGIT_LEG = 0.818

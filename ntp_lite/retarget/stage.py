@@ -12,9 +12,9 @@ import numpy as np
 
 from ntp_lite.config import ConfigError, Presets, atomic_write_text, config_hash, for_preset, to_dict
 from ntp_lite.layout import ACTION_DIM
-from ntp_lite.motion import DEEPMIMIC_CLIPS, MotionClip, MotionError
+from ntp_lite.motion import SOURCES, ClipRequest, MotionClip, MotionError, clip_for, get_source
 from ntp_lite.retarget.observe import observations
-from ntp_lite.retarget.solver import SOURCES, RetargetConfig, Retargeter, RetargetError, scale_targets
+from ntp_lite.retarget.solver import RetargetConfig, Retargeter, RetargetError, scale_targets
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -33,7 +33,7 @@ class RetargetRunConfig(Presets):
     def __post_init__(self):
         if self.source not in SOURCES:
             raise ConfigError(
-                f"RetargetRunConfig.source: unknown source {self.source!r}; expected one of {SOURCES}"
+                f"RetargetRunConfig.source: unknown source {self.source!r}; expected one of {tuple(SOURCES)}"
             )
         if self.clips < 1:
             raise ConfigError(f"RetargetRunConfig.clips: {self.clips!r}; expected >= 1")
@@ -53,55 +53,19 @@ class RetargetRunConfig(Presets):
         return cls(clips=200, retarget=RetargetConfig.paper())
 
 
-def source_clip(
-    source: str,
-    seed: int,
-    clip_seconds: float,
-    path: str | None = None,
-    trusted: bool = False,
-    index: int = 0,
-) -> tuple[MotionClip, MotionClip | None]:
-    """The clip a run of ``source`` retargets for ``seed``: (clip, clean clip for the video stream or None)."""
-    from ntp_lite import motion as M
-
-    if source in ("synthetic", "video"):
-        cfg = dataclasses.replace(M.GaitConfig.default(), duration_s=clip_seconds)
-        clean = M.synthesize_gait(cfg, seed=seed)
-        if source == "synthetic":
-            return clean, None
-        return M.emulate_video(clean, M.VideoNoiseConfig.default(), seed=seed + 1), clean
-    if source == "deepmimic":
-        name = M.DEEPMIMIC_CLIPS[index % 2]
-        probe = M.load_deepmimic(name, strides=1)
-        strides = max(1, int(np.ceil(clip_seconds / probe.duration)))
-        return M.load_deepmimic(name, strides=strides), None
-    if path is None:
-        raise ConfigError(f"source {source!r} needs --path FILE")
-    loader = {
-        "bvh": lambda p: M.load_bvh(p),
-        "amass": lambda p: M.load_amass(p, trusted=trusted),
-        "phalp": lambda p: M.load_phalp(p, trusted=trusted),
-    }[source]
-    return loader(path), None
-
-
 def keep_clip(metrics: dict, source: str, cfg: RetargetConfig) -> bool:
     """The paper's filter by optimisation cost. MoCap / synthetic: mean keypoint error <= cap and no
     bound violations. Video: normalised cost <= ``video_max_cost`` and error <= ``video_max_error_m``."""
     err = metrics["mean_keypoint_error_cm"] / 100
     if not np.isfinite(err):
         return False
-    if source in ("video", "phalp"):
+    if get_source(source).noisy:
         return (
             metrics["cost_normalised"] <= cfg.video_max_cost
             and err <= cfg.video_max_error_m
             and metrics["limit_violations"] == 0
         )
     return err <= cfg.mocap_max_error_m and metrics["limit_violations"] == 0
-
-
-def task_of(source: str) -> str:
-    return {"synthetic": "synthetic", "video": "video", "phalp": "video"}.get(source, "mocap")
 
 
 def make_episode_from(
@@ -159,7 +123,7 @@ def make_episode_from(
         obs=obs,
         action=np.zeros((T, ACTION_DIM), np.float32),
         has_action=np.zeros(T, bool),
-        task=task_of(source),
+        task=get_source(source).task,
         meta=meta,
     )
     return ep, rec
@@ -181,20 +145,14 @@ class _ClipJob:
     def __call__(self, seed: int):
         if self._rt is None:
             self._rt = Retargeter(self.run_cfg.retarget)
-        index = int(seed) % 2
-        if self.run_cfg.source == "deepmimic" and self.base_seed is not None:  # walk, run in episode order
+        index = 0  # the clip's position in the run (sources with a fixed set of clips take them in order)
+        if self.base_seed is not None:
             from ntp_lite.dataset import episode_seed
 
             order = [episode_seed(self.base_seed, i) for i in range(self.run_cfg.clips)]
-            index = order.index(int(seed)) % 2 if int(seed) in order else index
-        clip, clean = source_clip(
-            self.run_cfg.source,
-            int(seed) % (2**31),
-            self.run_cfg.clip_seconds,
-            self.path,
-            self.trusted,
-            index,
-        )
+            index = order.index(int(seed)) if int(seed) in order else 0
+        request = ClipRequest(int(seed) % (2**31), self.run_cfg.clip_seconds, index, self.path, self.trusted)
+        clip, clean = clip_for(self.run_cfg.source, request)
         ep, rec = make_episode_from(self._rt, clip, self.run_cfg.source, seed, clean)
         atomic_write_text(self.log_dir / f"clip-{seed}.json", json.dumps(rec, sort_keys=True) + "\n")
         return ep
@@ -213,9 +171,10 @@ def run(
     from ntp_lite.dataset import generate
 
     out = Path(out)
-    n = 1 if run_cfg.source in ("bvh", "amass", "phalp") else run_cfg.clips
-    if run_cfg.source == "deepmimic":  # two distinct clips (walk, run), independent of the seed
-        n = min(n, len(DEEPMIMIC_CLIPS))
+    src = get_source(run_cfg.source)
+    n = 1 if src.from_file else run_cfg.clips
+    if src.clips is not None:  # a fixed set of distinct clips (DeepMimic: walk, run), independent of the seed
+        n = min(n, src.clips)
     # the output folder and the stored config never hold ``jobs``: any number of workers writes the same bytes,
     # so a run with other ``jobs`` resumes this one
     key = dataclasses.replace(run_cfg, jobs=1)
@@ -283,7 +242,7 @@ def summarize(recs: list[dict], root: Path | str, wall_s: float | None = None) -
 # ---------------------------------------------------------------------------------------------------------------
 def add_cli_arguments(parser) -> None:
     parser.add_argument(
-        "--source", choices=SOURCES, default="synthetic", help="motion source (default synthetic)"
+        "--source", choices=tuple(SOURCES), default="synthetic", help="motion source (default synthetic)"
     )
     parser.add_argument("--path", default=None, help="input file for bvh / amass / phalp")
     parser.add_argument("--clips", type=int, default=None, help="number of clips (default: the preset's)")
