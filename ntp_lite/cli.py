@@ -1,8 +1,10 @@
 """``python -m ntp_lite STAGE``: one subcommand per pipeline stage (one JSON object on the last stdout line).
 
-Each stage lives in its own module, which provides ``add_cli_arguments(parser)`` and ``run_cli(args) -> dict``.
-This file only adds the common flags (``--preset``, ``--seed``, ``--out``), dispatches, and prints the stage's
-metrics as one JSON object on the last line of stdout.
+Each stage lives in its own module, which provides ``add_cli_arguments(parser)`` and ``run_cli(args) -> dict``; a
+pipeline stage's ``run_cli`` builds its config from the flags and calls the module's ``run(cfg, out, *, seed, jobs,
+…inputs) -> dict``, the function ``reproduce`` and users' scripts call too. This file only adds the common flags
+(``--preset``, ``--seed``, ``--out``), dispatches, and prints the stage's metrics as one JSON object on the last
+line of stdout.
 """
 
 from __future__ import annotations

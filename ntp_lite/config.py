@@ -86,6 +86,21 @@ def config_hash(*cfgs: Any, length: int = 12) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:length]
 
 
+#: Each stage's folder under a run's ``out`` (``python -m ntp_lite STAGE --out DIR``)
+STAGE_FOLDERS = {"robot": "robot", "rollout": "datasets", "retarget": "retarget", "train": "train",
+                 "evaluate": "eval"}
+
+
+def stage_dir(out: str | Path, stage: str, name: str, *key: Any) -> Path:
+    """Where ``stage`` writes its artifact ``name`` under the run folder ``out``: ``out/<stage folder>/<name>-<hash>``,
+    the hash over ``key`` — everything that determines the artifact's bytes (configs, seed, inputs), never the
+    number of worker processes, so a run with other ``jobs`` resumes the same folder. The one place folders are
+    named; every stage's ``run(cfg, out, *, seed, jobs)`` calls it."""
+    if stage not in STAGE_FOLDERS:
+        raise ConfigError(f"stage: unknown stage {stage!r}; expected one of {tuple(STAGE_FOLDERS)}")
+    return Path(out) / STAGE_FOLDERS[stage] / f"{name}-{config_hash(*key)}"
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` through a temporary file and a rename, so readers never see half a file."""
     path = Path(path)

@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 import pandas as pd
 
-from ntp_lite.config import ConfigError, Presets, for_preset
+from ntp_lite.config import ConfigError, Presets, for_preset, stage_dir
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
@@ -513,6 +513,52 @@ def _scenario_options(args, cfg: EvalConfig) -> dict:
     return opts
 
 
+def policy_factory(policy: str | Path):
+    """``policy`` ("teacher", "pretrained" or a checkpoint) -> (picklable factory, name, id for the output folder).
+    A missing or corrupt checkpoint fails here, naming it, before any worker starts."""
+    if str(policy) == "teacher":
+        return teacher_factory, "teacher", "teacher"
+    import hashlib
+
+    from ntp_lite.policy import load_checkpoint, pretrained_path
+
+    if str(policy) == "pretrained":
+        ckpt, name = pretrained_path(), "student-pretrained"
+    else:
+        ckpt = Path(policy)
+        if not ckpt.exists():
+            raise ConfigError(f"--policy: {str(policy)!r} is neither 'teacher', 'pretrained' nor an existing "
+                              "checkpoint")
+        name = f"student-{ckpt.parent.name if ckpt.is_file() else ckpt.name}"
+    load_checkpoint(ckpt)
+    weights = ckpt if ckpt.is_file() else ckpt / "model.safetensors"
+    return StudentFactory(ckpt), name, hashlib.sha256(weights.read_bytes()).hexdigest()
+
+
+def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, policy: str | Path = "teacher",
+        scenario: str = "protocol", **options) -> dict:
+    """The ``evaluate`` stage: one scenario for one policy ("teacher", "pretrained" or a checkpoint), written under
+    ``out/eval/<policy>-<scenario>-<hash of cfg, scenario, options, seed, policy weights>/``: ``episodes.csv`` (one
+    row per episode; gait numbers for ``gait``) and, for the protocol, ``errors.npz``. Returns the CLI's metrics."""
+    factory, name, policy_id = policy_factory(policy)
+    res = evaluate(factory, cfg, seed=seed, jobs=jobs, scenario=scenario, **options)
+    folder = stage_dir(out, "evaluate", f"{name}-{scenario}", cfg, scenario, options, seed, policy_id)
+    folder.mkdir(parents=True, exist_ok=True)
+    metrics = {**res.summary(cfg.bootstrap, seed), "policy": str(policy), "scenario": scenario}
+    if scenario == "protocol":
+        np.savez(folder / "errors.npz", commands=res.commands, errors=res.errors, fell=res.fell)
+        metrics["errors"] = str(folder / "errors.npz")
+    table = res.table()
+    gait = res.gait().drop(columns="cell") if scenario == "gait" else None
+    (table if gait is None else pd.concat([table, gait], axis=1)).to_csv(folder / "episodes.csv", index=False)
+    metrics["table"] = str(folder / "episodes.csv")
+    if scenario != "protocol":
+        metrics["cells"] = res.cells(cfg.bootstrap, seed).to_dict(orient="records")
+    if gait is not None:
+        metrics["gait"] = {k: (None if pd.isna(v) else float(v)) for k, v in gait.mean(numeric_only=True).items()}
+    return metrics
+
+
 def run_cli(args) -> dict:
     cfg = for_preset(EvalConfig, args.preset)
     if args.episodes is not None:
@@ -520,34 +566,4 @@ def run_cli(args) -> dict:
             raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
         cfg = dataclasses.replace(cfg, **{"episodes" if args.scenario == "protocol" else "repeats": args.episodes})
     options = _scenario_options(args, cfg)
-    if args.policy == "teacher":
-        factory, tag = teacher_factory, "teacher"
-    else:
-        from ntp_lite.policy import load_checkpoint, pretrained_path
-
-        if args.policy == "pretrained":
-            ckpt, tag = pretrained_path(), "student-pretrained"
-        else:
-            ckpt = Path(args.policy)
-            if not ckpt.exists():
-                raise ConfigError(f"--policy: {args.policy!r} is neither 'teacher', 'pretrained' nor an existing "
-                                  "checkpoint")
-            tag = f"student-{ckpt.parent.name if ckpt.is_file() else ckpt.name}"
-        load_checkpoint(ckpt)  # a missing or corrupt file fails here, naming it, before any worker starts
-        factory = StudentFactory(ckpt)
-    res = evaluate(factory, cfg, seed=args.seed, jobs=args.jobs, scenario=args.scenario, **options)
-    out = Path(args.out) / "eval"
-    out.mkdir(parents=True, exist_ok=True)
-    stem = f"{tag}-seed{args.seed}" if args.scenario == "protocol" else f"{tag}-{args.scenario}-seed{args.seed}"
-    if args.scenario == "protocol":
-        np.savez(out / f"{stem}.npz", commands=res.commands, errors=res.errors, fell=res.fell)
-    table = res.table()
-    gait = res.gait().drop(columns="cell") if args.scenario == "gait" else None
-    (table if gait is None else pd.concat([table, gait], axis=1)).to_csv(out / f"{stem}.csv", index=False)
-    metrics = {**res.summary(cfg.bootstrap, args.seed), "policy": args.policy, "scenario": args.scenario,
-               "table": str(out / f"{stem}.csv")}
-    if args.scenario != "protocol":
-        metrics["cells"] = res.cells(cfg.bootstrap, args.seed).to_dict(orient="records")
-    if gait is not None:
-        metrics["gait"] = {k: (None if pd.isna(v) else float(v)) for k, v in gait.mean(numeric_only=True).items()}
-    return metrics
+    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, policy=args.policy, scenario=args.scenario, **options)

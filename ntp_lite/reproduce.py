@@ -1,52 +1,59 @@
 """``python -m ntp_lite reproduce --preset P``: every stage of the pipeline, end to end.
 
-Stages run through the same ``run_cli`` functions as the individual subcommands (one way to do each thing), in
-pipeline order. Each stage's metrics are written to ``<out>/results.json`` as soon as it finishes, and
+Every stage is ``run(cfg, out, *, seed, jobs, …inputs) -> dict`` in its module (``robot``, ``rollouts``,
+``retarget``, ``train``, ``evaluate``), which its CLI subcommand also calls; this module calls them with the preset's
+configs, in pipeline order, and each names its output folder by ``config.stage_dir`` (a config hash, never
+``jobs``). Each stage's metrics are written to ``<out>/results.json`` as soon as it finishes, and
 ``<out>/results.md`` holds the results table (paper number beside the kit's) and the scenario table.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
-from ntp_lite.cli import build_parser, load_stage
-from ntp_lite.config import atomic_write_text, preset_name
-
-
-def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, str, list[str]]]:
-    """(key, stage, argv) in pipeline order; ``{…}`` placeholders are filled from earlier results."""
-    common = ["--preset", preset, "--seed", str(seed), "--out", str(out)]
-    return [
-        ("robot", "robot", common),
-        ("teacher_rollouts", "rollout", ["--source", "teacher", "--jobs", "2", *common]),
-        ("model_based_rollouts", "rollout", ["--source", "model_based", "--jobs", "2", *common]),
-        ("retarget_synthetic", "retarget", ["--source", "synthetic", *common]),
-        ("retarget_deepmimic", "retarget", ["--source", "deepmimic", *common]),
-        ("retarget_video", "retarget", ["--source", "video", *common]),
-        ("train", "train", ["--data", "{teacher_rollouts.dataset}", "{model_based_rollouts.dataset}",
-                            "{retarget_synthetic.dataset}", "{retarget_deepmimic.dataset}",
-                            "{retarget_video.dataset}", *common]),
-        ("evaluate_teacher", "evaluate", ["--policy", "teacher", "--jobs", "2", *common]),
-        ("evaluate_student", "evaluate", ["--policy", "{train.checkpoint}", "--jobs", "2", *common]),
-        *((f"scenario_{sc}_{who}", "evaluate", ["--policy", policy, "--scenario", sc, "--jobs", "2", *common])
-          for sc in SCENARIOS for who, policy in (("teacher", "teacher"), ("student", "{train.checkpoint}"))),
-    ]
-
+from ntp_lite.config import atomic_write_text, for_preset, preset_name
 
 SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  # beyond the protocol
+DATA = ("teacher_rollouts", "model_based_rollouts", "retarget_synthetic", "retarget_deepmimic", "retarget_video")
 
 
-def _fill(argv: list[str], results: dict) -> list[str]:
-    out = []
-    for a in argv:
-        if a.startswith("{") and a.endswith("}"):
-            key, field = a[1:-1].split(".")
-            out.append(str(results[key][field]))
-        else:
-            out.append(a)
-    return out
+def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict], dict]]]:
+    """(key, stage call) in pipeline order. Each call gets the results so far (the train stage reads the datasets'
+    folders, the student's evaluations the checkpoint) and runs one stage's ``run(cfg, out, …)`` with the preset's
+    config, as ``python -m ntp_lite STAGE --preset P --seed S --out DIR`` does."""
+    # the modules, by name: the package's top level exports functions of the same names (``train``, ``evaluate``)
+    evaluate, robot, rollouts, train, retarget = (importlib.import_module(f"ntp_lite.{m}") for m in (
+        "evaluate", "robot", "rollouts", "train", "retarget.stage"))
+
+    ecfg = for_preset(evaluate.EvalConfig, preset)
+    rcfg = for_preset(retarget.RetargetRunConfig, preset)
+
+    def rollout(src):
+        return lambda r: rollouts.run(rollouts.RolloutConfig.for_source(src, preset), out, seed=seed, jobs=2)
+
+    def retarget_run(src):
+        return lambda r: retarget.run(dataclasses.replace(rcfg, source=src), out, seed=seed)
+
+    def evaluation(who, scenario="protocol"):
+        return lambda r: evaluate.run(ecfg, out, seed=seed, jobs=2, scenario=scenario,
+                                      policy="teacher" if who == "teacher" else r["train"]["checkpoint"])
+
+    return [
+        ("robot", lambda r: robot.run(robot.RobotConfig.default(), out, seed=seed)),
+        ("teacher_rollouts", rollout("teacher")),
+        ("model_based_rollouts", rollout("model_based")),
+        *((f"retarget_{src}", retarget_run(src)) for src in ("synthetic", "deepmimic", "video")),
+        ("train", lambda r: train.run(for_preset(train.TrainConfig, preset), out, seed=seed,
+                                      data=[r[k]["dataset"] for k in DATA])),
+        ("evaluate_teacher", evaluation("teacher")),
+        ("evaluate_student", evaluation("student")),
+        *((f"scenario_{sc}_{who}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "student")),
+    ]
 
 
 def reproduce(preset: str | None, seed: int, out: str | Path) -> dict:
@@ -54,11 +61,9 @@ def reproduce(preset: str | None, seed: int, out: str | Path) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results: dict = {}
-    parser = build_parser()
-    for key, stage, argv in _plan(preset, seed, out):
+    for key, call in _plan(preset, seed, out):
         t0 = time.perf_counter()
-        args = parser.parse_args([stage, *_fill(argv, results)])
-        results[key] = {**load_stage(stage).run_cli(args), "wall_s": round(time.perf_counter() - t0, 1)}
+        results[key] = {**call(results), "wall_s": round(time.perf_counter() - t0, 1)}
         atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True, default=str) + "\n")
         print(f"[reproduce] {key}: {json.dumps(results[key], default=str)}", flush=True)
     return {"preset": preset, "results": str(out / "results.json"), **write_report(out, results, preset)}
@@ -97,8 +102,10 @@ def write_report(out: Path, results: dict, preset: str) -> dict:
     fig_dir = out / "figures"
     if "train" in results and Path(results["train"].get("log", "")).is_file():
         figures.append(_plot_training(Path(results["train"]["log"]), fig_dir / "training.png"))
-    if any(k.startswith("evaluate_") for k in results):
-        figures.append(_plot_tracking(out / "eval", fig_dir / "tracking_error.png"))
+    protocol = {k.removeprefix("evaluate_"): Path(v["errors"]) for k, v in results.items()
+                if k.startswith("evaluate_") and v.get("errors")}
+    if protocol:
+        figures.append(_plot_tracking(protocol, fig_dir / "tracking_error.png"))
     figures = [str(f) for f in figures if f is not None]
     lines += ["", *(f"![{Path(f).stem}]({Path(f).relative_to(out)})" for f in figures)]
     md = atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
@@ -144,20 +151,17 @@ def _plot_training(log_csv: Path, path: Path):
     return path
 
 
-def _plot_tracking(eval_dir: Path, path: Path):
+def _plot_tracking(files: dict[str, Path], path: Path):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    files = sorted(eval_dir.glob("*.npz"))
-    if not files:
-        return None
     fig, ax = plt.subplots(figsize=(5, 3))
-    for f in files:
+    for name, f in files.items():
         d = np.load(f)
-        ax.hist(d["errors"], bins=20, alpha=0.6, label=f"{f.stem} (falls {int(d['fell'].sum())})")
+        ax.hist(d["errors"], bins=20, alpha=0.6, label=f"{name} (falls {int(d['fell'].sum())})")
     ax.set(xlabel="tracking error [m]", ylabel="episodes")
     ax.legend(fontsize=7)
     path.parent.mkdir(parents=True, exist_ok=True)

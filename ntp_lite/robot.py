@@ -400,14 +400,20 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--leg-scale", type=float, default=1.0, help="leg segment scale (default 1.0)")
 
 
-def run_cli(args) -> dict:
-    cfg = dataclasses.replace(RobotConfig.default(), variant=args.variant, leg_scale=args.leg_scale)
-    out = Path(args.out)
-    xml = export_xml(out / "robot" / "digit.xml", cfg)
-    from ntp_lite.config import write_config_json
+def run(cfg: RobotConfig, out: str | Path, *, seed: int = 0, jobs: int = 1) -> dict:
+    """The ``robot`` stage: the MJCF and its config under ``out/robot/<variant>-<hash of cfg>/``, and the model's
+    summary. Building the robot is deterministic (``seed`` and ``jobs`` are accepted for the common signature)."""
+    from ntp_lite.config import stage_dir, write_config_json
 
-    write_config_json(out / "robot" / "config.json", robot=cfg)
+    folder = stage_dir(out, "robot", cfg.variant, cfg)
+    xml = export_xml(folder / "digit.xml", cfg)
+    write_config_json(folder / "config.json", robot=cfg)
     return {**summary(build_model(cfg)), "xml": str(xml)}
+
+
+def run_cli(args) -> dict:
+    return run(dataclasses.replace(RobotConfig.default(), variant=args.variant, leg_scale=args.leg_scale), args.out,
+               seed=args.seed)
 
 
 # ----------------------------------------------------------------------------------------------------------

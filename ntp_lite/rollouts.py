@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, config_hash, for_preset, to_dict
+from ntp_lite.config import ConfigError, config_hash, for_preset, stage_dir, to_dict
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.robot import RobotConfig
@@ -393,6 +393,13 @@ def rollout(cfg: RolloutConfig, out: str | Path, *, seed: int = 0, jobs: int = 1
     return metrics
 
 
+def run(cfg: RolloutConfig, out: str | Path, *, seed: int = 0, jobs: int = 1,
+        shard: tuple[int, int] | None = None, progress: bool = True) -> dict:
+    """The ``rollout`` stage: :func:`rollout` into ``out/datasets/<source>-<hash of cfg, seed>``."""
+    return rollout(cfg, stage_dir(out, "rollout", cfg.source, cfg, seed), seed=seed, jobs=jobs, shard=shard,
+                   progress=progress)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 def _parse_command(text: str) -> tuple[float, float, float]:
     try:
@@ -452,6 +459,5 @@ def run_cli(args) -> dict:
             raise ConfigError(f"--warmup: {args.warmup!r}; expected [0, {seconds}) s (0 = start walking at t = 0)")
         over["warmup"], over["warmup_levels"] = float(args.warmup), ()
     cfg = dataclasses.replace(cfg, **over)
-    tag = f"{cfg.source}-{config_hash(cfg, args.seed)}"
     shard = _parse_shard(args.shard) if args.shard else None
-    return rollout(cfg, Path(args.out) / "datasets" / tag, seed=args.seed, jobs=args.jobs, shard=shard)
+    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, shard=shard)

@@ -41,6 +41,7 @@ from ntp_lite.config import (
     atomic_write_text,
     config_hash,
     for_preset,
+    stage_dir,
     to_dict,
     write_config_json,
 )
@@ -582,9 +583,28 @@ def config_from_args(args) -> TrainConfig:
     return cfg.replace(model=mcfg, seed=args.seed, **changes)
 
 
+def run(cfg: TrainConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, data, dagger=None, resume: bool = False,
+        stop_after: int | None = None, progress: bool | None = None) -> dict:
+    """The ``train`` stage: :func:`train` on ``data`` (dataset folders or opened datasets) with ``seed`` as the
+    training seed, under ``out/train/train-<hash of cfg, data>``. ``dagger`` (a ``DaggerConfig``, opt-in, departs
+    from the paper) runs :func:`ntp_lite.dagger.run` instead, under ``out/train/dagger-<hash>``, its student
+    rollouts on ``jobs`` processes. Returns the CLI's metrics."""
+    cfg = cfg.replace(seed=seed)
+    datasets = _open(data)
+    if dagger is not None and dagger.rounds > 0:
+        from ntp_lite import dagger as dagger_mod
+
+        if resume or stop_after is not None:
+            raise ConfigError("--dagger-rounds: resumes by itself (rerun the same command); drop --resume/--stop-after")
+        workdir = stage_dir(out, "train", "dagger", cfg, dagger, _data_id(datasets), seed)
+        r, rounds = dagger_mod.run(cfg, datasets, workdir, dagger, seed=seed, jobs=jobs, progress=progress)
+        return {**r.to_dict(), "dagger_rounds": rounds}
+    workdir = stage_dir(out, "train", "train", cfg, _data_id(datasets))
+    return train(cfg, datasets, workdir, resume=resume, stop_after=stop_after, progress=progress).to_dict()
+
+
 def run_cli(args) -> dict:
-    cfg = config_from_args(args)
-    datasets = _open(args.data)
+    dcfg = None
     if args.dagger_rounds:
         from ntp_lite import dagger
 
@@ -594,16 +614,10 @@ def run_cli(args) -> dict:
         dcfg = dataclasses.replace(dcfg, rounds=args.dagger_rounds,
                                    episodes=args.dagger_episodes if args.dagger_episodes is not None
                                    else dcfg.episodes)
-        if args.resume or args.stop_after is not None:
-            raise ConfigError("--dagger-rounds: resumes by itself (rerun the same command); drop --resume/--stop-after")
-        workdir = Path(args.out) / f"dagger-{config_hash(cfg, dcfg, _data_id(datasets), args.seed)}"
-        r, rounds = dagger.run(cfg, datasets, workdir, dcfg, seed=args.seed, jobs=args.jobs)
-        return {**r.to_dict(), "dagger_rounds": rounds}
-    workdir = Path(args.out) / f"train-{config_hash(cfg, _data_id(datasets))}"
-    r = train(cfg, datasets, workdir, resume=args.resume, stop_after=args.stop_after)
-    return r.to_dict()
+    return run(config_from_args(args), args.out, seed=args.seed, jobs=args.jobs, data=args.data, dagger=dcfg,
+               resume=args.resume, stop_after=args.stop_after)
 
 
-__all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "train", "train_step", "make_optimizer",
+__all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "run", "train", "train_step", "make_optimizer",
            "validation_error", "learning_rate", "split_episodes", "save_checkpoint", "load_model", "check_data_fits",
            "masked_mse", "mask_token_summary"]

@@ -38,4 +38,25 @@ def test_robot_stage_rejects_bad_options(tmp_path):
     out = _run_cli("robot", "--out", str(tmp_path), "--leg-scale", "-1")
     assert out.returncode != 0
     assert "leg_scale" in out.stderr
-    assert not (tmp_path / "robot" / "digit.xml").exists()  # nothing half-written
+    assert not list(tmp_path.rglob("digit.xml"))  # nothing half-written
+
+
+def test_every_pipeline_stage_has_one_run_signature(tmp_path):
+    import importlib
+    import inspect
+
+    from ntp_lite.config import ConfigError, stage_dir
+
+    for name in ("robot", "rollouts", "retarget.stage", "train", "evaluate"):
+        module = importlib.import_module(f"ntp_lite.{name}")
+        params = list(inspect.signature(module.run).parameters.values())
+        assert [p.name for p in params[:2]] == ["cfg", "out"], module.__name__
+        kinds = {p.name: p.kind for p in params}
+        assert kinds["seed"] == kinds["jobs"] == inspect.Parameter.KEYWORD_ONLY, module.__name__
+    # one place names folders: stage folder / name-hash of the key
+    a = stage_dir(tmp_path, "rollout", "teacher", {"x": 1}, 0)
+    assert a.parent == tmp_path / "datasets" and a.name.startswith("teacher-")
+    assert a == stage_dir(tmp_path, "rollout", "teacher", {"x": 1}, 0) != stage_dir(tmp_path, "rollout", "teacher",
+                                                                                    {"x": 1}, 1)
+    with pytest.raises(ConfigError, match="unknown stage 'shipping'"):
+        stage_dir(tmp_path, "shipping", "x")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -101,7 +102,9 @@ def test_cli_evaluate_teacher(tmp_path, capsys):
     m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {"tracking_error_mean", "tracking_error_ci95", "fall_rate", "episodes"} <= m.keys()
     assert m["episodes"] == 2 and np.isfinite(m["tracking_error_mean"])
-    saved = np.load(tmp_path / "eval" / "teacher-seed0.npz")
+    saved = np.load(m["errors"])
+    assert Path(m["errors"]).parent.parent == tmp_path / "eval" and Path(m["errors"]).parent.name.startswith(
+        "teacher-protocol-")
     assert saved["errors"].shape == (2,) and saved["errors"].mean() == pytest.approx(m["tracking_error_mean"])
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, Presets, atomic_write_text, config_hash, for_preset, to_dict
+from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, stage_dir, to_dict
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import SOURCES, ClipRequest, MotionClip, MotionError, clip_for, get_source
 from ntp_lite.retarget.observe import observations
@@ -21,13 +21,13 @@ from ntp_lite.retarget.solver import RetargetConfig, Retargeter, RetargetError, 
 # Sources, filter, dataset
 @dataclass(frozen=True)
 class RetargetRunConfig(Presets):
-    """What ``retarget`` produces: source, clip count and length, sub-configs. ``jobs``: parallel workers."""
+    """What ``retarget`` produces: source, clip count and length, sub-configs (the worker count is an argument of
+    :func:`run`, not part of what is produced)."""
 
     source: str = "synthetic"
     clips: int = 24
     clip_seconds: float = 10.0
     shard_size: int = 8
-    jobs: int = 1
     retarget: RetargetConfig = dataclasses.field(default_factory=RetargetConfig)
 
     def __post_init__(self):
@@ -39,10 +39,8 @@ class RetargetRunConfig(Presets):
             raise ConfigError(f"RetargetRunConfig.clips: {self.clips!r}; expected >= 1")
         if not (1.0 <= self.clip_seconds <= 120.0):
             raise ConfigError(f"RetargetRunConfig.clip_seconds: {self.clip_seconds!r}; expected [1, 120] s")
-        if self.shard_size < 1 or self.jobs < 1:
-            raise ConfigError(
-                f"RetargetRunConfig.shard_size/jobs: {self.shard_size!r}/{self.jobs!r}; expected >= 1"
-            )
+        if self.shard_size < 1:
+            raise ConfigError(f"RetargetRunConfig.shard_size: {self.shard_size!r}; expected >= 1")
 
     @classmethod
     def tiny(cls) -> RetargetRunConfig:
@@ -159,38 +157,36 @@ class _ClipJob:
 
 
 def run(
-    run_cfg: RetargetRunConfig,
+    cfg: RetargetRunConfig,
     out: str | Path,
+    *,
     seed: int = 0,
+    jobs: int = 1,
     path: str | None = None,
     trusted: bool = False,
     progress: bool = False,
 ) -> dict:
-    """Retarget ``run_cfg.clips`` clips of ``run_cfg.source`` into an obs-only dataset under ``out``; returns the
-    metrics dict of the CLI plus per-source statistics. File sources retarget the one file."""
+    """The ``retarget`` stage: ``cfg.clips`` clips of ``cfg.source`` retargeted into an obs-only dataset
+    under ``out/retarget/<source>-<hash of cfg, seed, path>``; returns the metrics dict of the CLI plus
+    per-source statistics. File sources retarget the one file. Any ``jobs`` writes the same bytes."""
     from ntp_lite.dataset import generate
 
-    out = Path(out)
-    src = get_source(run_cfg.source)
-    n = 1 if src.from_file else run_cfg.clips
+    src = get_source(cfg.source)
+    n = 1 if src.from_file else cfg.clips
     if src.clips is not None:  # a fixed set of distinct clips (DeepMimic: walk, run), independent of the seed
         n = min(n, src.clips)
-    # the output folder and the stored config never hold ``jobs``: any number of workers writes the same bytes,
-    # so a run with other ``jobs`` resumes this one
-    key = dataclasses.replace(run_cfg, jobs=1)
-    h = config_hash(key, {"seed": seed, "path": str(path)})
-    root = out / "retarget" / f"{run_cfg.source}-{h}"
+    root = stage_dir(out, "retarget", cfg.source, cfg, {"seed": seed, "path": str(path)})
     log_dir = root / "meta" / "ntp_retarget"
-    job = _ClipJob(dataclasses.replace(run_cfg, clips=n), log_dir, path, trusted, seed)
+    job = _ClipJob(dataclasses.replace(cfg, clips=n), log_dir, path, trusted, seed)
     t0 = time.perf_counter()
     res = generate(
         root,
         job,
         n,
         seed=seed,
-        config={"retarget_run": to_dict(key), "path": str(path)},
-        shard_size=run_cfg.shard_size,
-        jobs=run_cfg.jobs,
+        config={"retarget_run": to_dict(cfg), "path": str(path)},
+        shard_size=cfg.shard_size,
+        jobs=jobs,
         progress=progress,
     )
     wall = time.perf_counter() - t0
@@ -259,10 +255,10 @@ def add_cli_arguments(parser) -> None:
 
 def run_cli(args) -> dict:
     cfg = for_preset(RetargetRunConfig, args.preset)
-    over = {"source": args.source, "jobs": args.jobs}
+    over = {"source": args.source}
     if args.clips is not None:
         over["clips"] = args.clips
     if args.clip_seconds is not None:
         over["clip_seconds"] = args.clip_seconds
     cfg = dataclasses.replace(cfg, **over)
-    return run(cfg, args.out, seed=args.seed, path=args.path, trusted=args.trust_pickle)
+    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, path=args.path, trusted=args.trust_pickle)
