@@ -15,6 +15,8 @@ import os
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
+
 PRESETS = ("tiny", "default", "paper")
 TINY_ENV = "NTP_LITE_TINY"
 
@@ -30,9 +32,85 @@ class ConfigError(NtpLiteError, ValueError):
     """A configuration value is invalid; the message names the field, what came and what was expected."""
 
 
-class Presets:
+@dataclasses.dataclass(frozen=True)
+class Check:
+    """A field's declared constraint (see :func:`param`): bounds, an int, a choice, or a sequence of ``length``
+    values each within the bounds. Every config reports a violation with one template naming the field."""
+
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+    integer: bool = False
+    choices: tuple | None = None
+    length: int | None = None  # a sequence of exactly this many values (-1: one or more); bounds apply to each
+    optional: bool = False  # None is allowed
+    unit: str = ""
+
+    def ok(self, v: Any) -> bool:
+        if v is None:
+            return self.optional
+        if self.length is not None:
+            try:
+                items = list(v)
+            except TypeError:
+                return False
+            n_ok = len(items) >= 1 if self.length == -1 else len(items) == self.length
+            return n_ok and all(self._scalar_ok(x) for x in items)
+        return self._scalar_ok(v)
+
+    def _scalar_ok(self, v: Any) -> bool:
+        if self.choices is not None:
+            return v in self.choices
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            return False
+        if self.integer and not isinstance(v, (int, np.integer)):
+            return False
+        if not np.isfinite(v):
+            return False
+        return ((self.ge is None or v >= self.ge) and (self.gt is None or v > self.gt)
+                and (self.le is None or v <= self.le) and (self.lt is None or v < self.lt))
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            what = f"one of {self.choices}"
+        else:
+            lo = f"[{self.ge:g}" if self.ge is not None else f"({self.gt:g}" if self.gt is not None else None
+            hi = f"{self.le:g}]" if self.le is not None else f"{self.lt:g})" if self.lt is not None else None
+            bounds = (f"in {lo}, {hi}" if lo and hi else f">= {self.ge:g}" if self.ge is not None
+                      else f"> {self.gt:g}" if self.gt is not None else f"<= {self.le:g}" if self.le is not None
+                      else f"< {self.lt:g}" if self.lt is not None else "")
+            what = " ".join(x for x in ("an int" if self.integer else "a finite number", bounds, self.unit) if x)
+        if self.length is not None:
+            what = ("one or more values, each " if self.length == -1 else f"{self.length} values, each ") + what
+        return what + (" (or None)" if self.optional else "")
+
+
+def param(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING, **check: Any):
+    """A config field with a declared :class:`Check`, e.g. ``step_period: float = param(0.36, gt=0, unit="s")``."""
+    return dataclasses.field(default=default, default_factory=default_factory, metadata={"check": Check(**check)})
+
+
+class Validated:
+    """Mixin for config dataclasses: ``__post_init__`` checks every field declared with :func:`param` (one message
+    template: ``Class.field: expected …, got …``), then the class's ``_cross_checks()`` for constraints between
+    fields."""
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        for f in dataclasses.fields(self):
+            check = f.metadata.get("check")
+            if check is not None and not check.ok(v := getattr(self, f.name)):
+                raise ConfigError(f"{name}.{f.name}: expected {check.describe()}, got {v!r}")
+        self._cross_checks()
+
+    def _cross_checks(self) -> None:
+        pass
+
+
+class Presets(Validated):
     """Mixin for config dataclasses: each of ``tiny()``, ``default()`` and ``paper()`` is the class's field defaults
-    unless the class overrides it (``for_preset`` picks one by name)."""
+    unless the class overrides it (``for_preset`` picks one by name); fields are checked as :class:`Validated`."""
 
     @classmethod
     def default(cls):

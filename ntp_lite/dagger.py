@@ -19,7 +19,7 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ntp_lite.config import ConfigError, Presets, config_hash, to_dict
+from ntp_lite.config import ConfigError, Presets, config_hash, param, to_dict
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
@@ -34,16 +34,12 @@ def _student_rollouts() -> RolloutConfig:
 
 @dataclass(frozen=True)
 class DaggerConfig(Presets):
-    rounds: int = 1  # student-rollout rounds after the first training run
-    episodes: int = 200  # student episodes per round
+    rounds: int = param(1, ge=0, integer=True)  # student-rollout rounds after the first training run
+    episodes: int = param(200, ge=1, integer=True)  # student episodes per round
     trim_before_fall: float = 0.5  # seconds dropped before a fall [s]
     rollout: RolloutConfig = field(default_factory=_student_rollouts)  # commands, starts, episode length
 
-    def __post_init__(self):
-        if not (isinstance(self.rounds, int) and self.rounds >= 0):
-            raise ConfigError(f"DaggerConfig.rounds: {self.rounds!r}; expected an int >= 0")
-        if not (isinstance(self.episodes, int) and self.episodes >= 1):
-            raise ConfigError(f"DaggerConfig.episodes: {self.episodes!r}; expected an int >= 1")
+    def _cross_checks(self):
         if not (0 <= self.trim_before_fall < self.rollout.env.episode_seconds):
             raise ConfigError(f"DaggerConfig.trim_before_fall: {self.trim_before_fall!r} s; expected [0, "
                               f"{self.rollout.env.episode_seconds})")

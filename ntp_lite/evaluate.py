@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 import pandas as pd
 
-from ntp_lite.config import ConfigError, Presets, for_preset, stage_dir
+from ntp_lite.config import ConfigError, Presets, for_preset, param, stage_dir
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
@@ -43,40 +43,30 @@ from ntp_lite.teacher import Teacher, TeacherConfig
 
 @dataclass(frozen=True)
 class EvalConfig(Presets):
-    episodes: int = 245  # protocol episodes
-    seconds: float = 10.0
+    episodes: int = param(245, ge=1, integer=True)  # protocol episodes
+    seconds: float = param(10.0, gt=0, unit="s")
     heading_velocity: tuple[float, float] = (0.35, 0.70)  # [m/s]
     yaw_rate: tuple[float, float] = (-0.4, 0.4)  # [rad/s]
     lateral: float = 0.0
     bootstrap: int = 2000
-    batch: int = 35  # envs stepped together (one batched policy call per tick)
+    batch: int = param(35, ge=1, integer=True)  # envs stepped together (one batched policy call per tick)
     # the other scenarios
-    repeats: int = 5  # episodes per cell
-    start_jitter: float = 0.01  # σ [rad] of the per-episode joint offset at the start (not in the protocol)
+    repeats: int = param(5, ge=1, integer=True)  # episodes per cell
+    # σ [rad] of the per-episode joint offset at the start (not in the protocol)
+    start_jitter: float = param(0.01, ge=0, le=0.1, unit="rad")
     speed: float = 0.5  # [m/s] forward command of the yaw, gait and sweep scenarios
     yaw_rates: tuple[float, ...] = (0.0, 0.05, -0.05, 0.1, -0.1, 0.2, -0.2, 0.3, -0.3, 0.4, -0.4)
     unseen_commands: tuple[tuple[float, float, float], ...] = ((-0.25, 0.0, 0.0), (-0.5, 0.0, 0.0),
                                                                (0.0, 0.15, 0.0), (0.0, -0.15, 0.0))
     push_forces: tuple[float, ...] = (40.0, 80.0, 120.0, 160.0)  # [N]
     push_directions: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)  # [deg] 0 = forward, 90 = left
-    push_time: float = 4.0  # [s]
+    push_time: float = param(4.0, gt=0, unit="s")  # [s]
     push_duration: float = 0.1  # [s]
-    frictions: tuple[float, ...] = (0.2, 0.3, 0.5, 1.0)  # floor sliding friction (the robot's floor: 1.0)
-    payloads: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0)  # [kg] on the torso (the robot: ~48 kg)
+    # floor sliding friction (the robot's floor: 1.0)
+    frictions: tuple[float, ...] = param((0.2, 0.3, 0.5, 1.0), ge=0, length=-1)
+    # [kg] on the torso (the robot: ~48 kg)
+    payloads: tuple[float, ...] = param((0.0, 5.0, 10.0, 20.0), ge=0, length=-1, unit="kg")
     leg_scales: tuple[float, ...] = (0.9, 0.95, 1.0, 1.05, 1.1)
-
-    def __post_init__(self):
-        for name in ("episodes", "batch", "repeats"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                raise ConfigError(f"EvalConfig.{name}: {getattr(self, name)!r}; expected an int >= 1")
-        if self.seconds <= 0:
-            raise ConfigError(f"EvalConfig.seconds: {self.seconds!r}; expected > 0")
-        if not (0 <= self.start_jitter <= 0.1):
-            raise ConfigError(f"EvalConfig.start_jitter: {self.start_jitter!r}; expected [0, 0.1] rad")
-        if not self.push_time > 0:
-            raise ConfigError(f"EvalConfig.push_time: {self.push_time!r}; expected > 0 s")
-        if any(f < 0 for f in self.frictions) or any(m < 0 for m in self.payloads):
-            raise ConfigError(f"EvalConfig.frictions/payloads: {self.frictions!r}, {self.payloads!r}; expected >= 0")
 
     @classmethod
     def tiny(cls) -> EvalConfig:

@@ -33,7 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ntp_lite.config import ConfigError, NtpLiteError, Presets
+from ntp_lite.config import ConfigError, NtpLiteError, Presets, param
 from ntp_lite.layout import ACTION_DIM, OBS_DIM  # m, n
 
 TOKEN_LAYOUTS = ("concat", "separate")
@@ -52,34 +52,27 @@ class ModelError(NtpLiteError, ValueError):
 class ModelConfig(Presets):
     """Architecture and modelling variant. Every field is part of the checkpoint."""
 
-    obs_dim: int = OBS_DIM  # m
-    action_dim: int = ACTION_DIM  # n
-    d_model: int = 192  # embedding width; with n_head sets the compute per token (~12 d^2 params per layer)
-    n_layer: int = 4
-    n_head: int = 4  # d_model must divide into heads
-    context: int = 16  # K: steps per window (16 in the paper; 32 and 48 in its context study)
-    mlp_ratio: int = 4  # hidden width of the ReLU MLP, in units of d_model
-    dropout: float = 0.0  # the paper's small models train well without it
-    token_layout: str = "concat"  # "concat": one token per step (paper default); "separate": two, twice as long
-    alignment: str = "aligned"  # "aligned": predict the next token of the same modality; "nonaligned": next token
-    loss: str = "state_action"  # "state_action" (paper) or "action_only" (behaviour cloning baseline)
-    bn_momentum: float = 0.1  # input BatchNorm running-statistics momentum
+    obs_dim: int = param(OBS_DIM, ge=1, integer=True)  # m
+    action_dim: int = param(ACTION_DIM, ge=1, integer=True)  # n
+    # embedding width; with n_head sets the compute per token (~12 d^2 params per layer)
+    d_model: int = param(192, ge=1, integer=True)
+    n_layer: int = param(4, ge=1, integer=True)
+    n_head: int = param(4, ge=1, integer=True)  # d_model must divide into heads
+    # K: steps per window (16 in the paper; 32 and 48 in its context study)
+    context: int = param(16, ge=1, integer=True)
+    mlp_ratio: int = param(4, ge=1, integer=True)  # hidden width of the ReLU MLP, in units of d_model
+    dropout: float = param(0.0, ge=0, lt=1)  # the paper's small models train well without it
+    # "concat": one token per step (paper default); "separate": two, twice as long
+    token_layout: str = param("concat", choices=TOKEN_LAYOUTS)
+    # "aligned": predict the next token of the same modality; "nonaligned": next token
+    alignment: str = param("aligned", choices=ALIGNMENTS)
+    # "state_action" (paper) or "action_only" (behaviour cloning baseline)
+    loss: str = param("state_action", choices=LOSSES)
+    bn_momentum: float = param(0.1, gt=0, le=1)  # input BatchNorm running-statistics momentum
 
-    def __post_init__(self) -> None:
-        for name in ("obs_dim", "action_dim", "d_model", "n_layer", "n_head", "context", "mlp_ratio"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"ModelConfig.{name}: expected a positive int, got {v!r}")
+    def _cross_checks(self) -> None:
         if self.d_model % self.n_head:
             raise ConfigError(f"ModelConfig.d_model: {self.d_model} is not divisible by n_head={self.n_head}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ConfigError(f"ModelConfig.dropout: expected 0 <= dropout < 1, got {self.dropout!r}")
-        if not 0.0 < self.bn_momentum <= 1.0:
-            raise ConfigError(f"ModelConfig.bn_momentum: expected (0, 1], got {self.bn_momentum!r}")
-        for name, allowed in (("token_layout", TOKEN_LAYOUTS), ("alignment", ALIGNMENTS), ("loss", LOSSES)):
-            if getattr(self, name) not in allowed:
-                raise ConfigError(f"ModelConfig.{name}: unknown variant {getattr(self, name)!r}; "
-                                  f"expected one of {allowed}")
         if self.alignment == "nonaligned" and self.token_layout != "separate":
             raise ConfigError("ModelConfig.alignment: 'nonaligned' needs token_layout='separate' (with one "
                               "token per step the next token is always the same modality)")

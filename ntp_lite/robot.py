@@ -20,7 +20,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ntp_lite.config import ConfigError, Presets, atomic_write_text
+from ntp_lite.config import ConfigError, Presets, atomic_write_text, param
 from ntp_lite.layout import ARM_JOINTS, JOINT_NAMES, LEG_ACTUATED, SIDES  # noqa: F401
 
 LEG_JOINTS = ("hip_roll", "hip_yaw", "hip_pitch", "knee", "tarsus", "toe_pitch", "toe_roll")
@@ -118,35 +118,21 @@ class RobotConfig(Presets):
     """
 
     variant: str = "default"
-    leg_scale: float = 1.0
-    floor_solref: tuple[float, float] = (0.005, 1.0)
-    floor_solimp: tuple[float, float, float, float, float] | None = None
-    floor_friction: tuple[float, float, float] = _CONTACT_FRICTION
-    timestep: float = 0.001
-    iterations: int = 50
+    leg_scale: float = param(1.0, ge=0.8, le=1.2)
+    floor_solref: tuple[float, float] = param((0.005, 1.0), gt=0, length=2)
+    floor_solimp: tuple[float, float, float, float, float] | None = param(None, length=5, optional=True)
+    floor_friction: tuple[float, float, float] = param(_CONTACT_FRICTION, ge=0, length=3)
+    timestep: float = param(0.001, gt=0, le=0.002, unit="s")
+    iterations: int = param(50, ge=1, integer=True)
 
     VARIANTS = ("default",)
 
-    def __post_init__(self):
+    def _cross_checks(self):
         if self.variant not in self.VARIANTS:
             raise ConfigError(f"RobotConfig.variant: unknown variant {self.variant!r}; expected one of {self.VARIANTS}")
-        if not (0.8 <= self.leg_scale <= 1.2):
-            raise ConfigError(f"RobotConfig.leg_scale: {self.leg_scale!r} is outside [0.8, 1.2] (must be positive)")
-        tc, dr = self.floor_solref
-        if not (tc > 0 and dr > 0):
-            raise ConfigError(f"RobotConfig.floor_solref: {self.floor_solref!r}; "
-                              "expected positive (timeconst, dampratio)")
-        if tc < 2 * self.timestep:
-            raise ConfigError(f"RobotConfig.floor_solref: time constant {tc} < 2*timestep {2 * self.timestep}")
-        if self.floor_solimp is not None and len(self.floor_solimp) != 5:
-            raise ConfigError(f"RobotConfig.floor_solimp: expected 5 numbers, got {self.floor_solimp!r}")
-        if any(f < 0 for f in self.floor_friction) or len(self.floor_friction) != 3:
-            raise ConfigError(f"RobotConfig.floor_friction: expected 3 non-negative numbers, "
-                              f"got {self.floor_friction!r}")
-        if not (0 < self.timestep <= 0.002):
-            raise ConfigError(f"RobotConfig.timestep: {self.timestep!r}; expected (0, 0.002] s")
-        if self.iterations < 1:
-            raise ConfigError(f"RobotConfig.iterations: {self.iterations!r}; expected >= 1")
+        if self.floor_solref[0] < 2 * self.timestep:
+            raise ConfigError(f"RobotConfig.floor_solref: time constant {self.floor_solref[0]} < 2*timestep "
+                              f"{2 * self.timestep}")
 
 
 # ---------------------------------------------------------------------------------------------------------------

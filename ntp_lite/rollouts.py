@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, config_hash, for_preset, stage_dir, to_dict
+from ntp_lite.config import ConfigError, Validated, config_hash, for_preset, param, stage_dir, to_dict
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.robot import RobotConfig
@@ -35,33 +35,25 @@ SOURCES = ("teacher", "model_based")
 
 
 @dataclass(frozen=True)
-class CommandRange:
+class CommandRange(Validated):
     """Clipped-normal command sampling: value = clip(N(mean, std), lo, hi), per axis (vx, vy, yaw rate)."""
 
     # teacher defaults: the paper's RL box vx [0, 1.0], vy [-0.5, 0.5], yaw [-0.5, 0.5], narrowed to where the
     # teacher follows: vx <= 0.85 (it falls at 1.0), |vy| <= 0.15 (feet cross beyond);
     # see data_cards/teacher_rollouts.md
-    mean: tuple[float, float, float] = (0.45, 0.0, 0.0)
-    std: tuple[float, float, float] = (0.3, 0.08, 0.25)
-    lo: tuple[float, float, float] = (0.0, -0.15, -0.5)
-    hi: tuple[float, float, float] = (0.85, 0.15, 0.5)
+    mean: tuple[float, float, float] = param((0.45, 0.0, 0.0), length=3)
+    std: tuple[float, float, float] = param((0.3, 0.08, 0.25), ge=0, length=3)
+    lo: tuple[float, float, float] = param((0.0, -0.15, -0.5), length=3)
+    hi: tuple[float, float, float] = param((0.85, 0.15, 0.5), length=3)
     # the teacher's envelope: yaw rate limited at speed, feet cross when turning fast
     yaw_limit_fast: float = 0.4  # |yaw| cap when |vx| > fast_speed
     fast_speed: float = 0.3
-    backward_fraction: float = 0.0  # share of episodes drawn from U(backward_lo, 0) in vx instead
+    backward_fraction: float = param(0.0, ge=0, le=1)  # share of episodes drawn from U(backward_lo, 0) in vx instead
     backward_lo: float = -0.5
 
-    def __post_init__(self):
-        for name in ("mean", "std", "lo", "hi"):
-            v = getattr(self, name)
-            if len(v) != 3 or not np.all(np.isfinite(v)):
-                raise ConfigError(f"CommandRange.{name}: expected 3 finite numbers (vx, vy, yaw), got {v!r}")
-        if np.any(np.asarray(self.std) < 0):
-            raise ConfigError(f"CommandRange.std: {self.std!r}; expected >= 0")
+    def _cross_checks(self):
         if np.any(np.asarray(self.lo) > np.asarray(self.hi)):
             raise ConfigError(f"CommandRange.lo/hi: lo {self.lo!r} exceeds hi {self.hi!r}")
-        if not (0.0 <= self.backward_fraction <= 1.0):
-            raise ConfigError(f"CommandRange.backward_fraction: {self.backward_fraction!r}; expected [0, 1]")
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         c = np.clip(rng.normal(self.mean, self.std), self.lo, self.hi)
@@ -73,72 +65,52 @@ class CommandRange:
 
 
 @dataclass(frozen=True)
-class RolloutConfig:
+class RolloutConfig(Validated):
     """One rollout job. Times [s], forces [N]."""
 
-    source: str = "teacher"
-    episodes: int = 400
+    source: str = param("teacher", choices=SOURCES)
+    episodes: int = param(400, ge=1, integer=True)
     env: EnvConfig = field(default_factory=EnvConfig)
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     commands: CommandRange = field(default_factory=CommandRange)
     warmup: float = 1.0
-    command_changes: int = 0  # extra mid-episode command draws (piecewise-constant segments)
-    push_probability: float = 0.0
-    push_force: tuple[float, float] = (60.0, 60.0)  # U(lo, hi) [N], fixed random horizontal direction
+    command_changes: int = param(0, ge=0, integer=True)  # extra mid-episode command draws (piecewise-constant segments)
+    push_probability: float = param(0.0, ge=0, le=1)
+    # U(lo, hi) [N], fixed random horizontal direction
+    push_force: tuple[float, float] = param((60.0, 60.0), ge=0, length=2)
     push_duration: float = 0.1
-    push_window: tuple[float, float] = (2.0, 8.0)
+    push_window: tuple[float, float] = param((2.0, 8.0), ge=0, length=2)
     # model-based randomization, drawn per episode when randomize=True
     randomize: bool = False
-    torso_height_range: tuple[float, float] = (0.94, 1.00)
-    swing_apex_range: tuple[float, float] = (0.05, 0.10)
-    floor_timeconst_range: tuple[float, float] = (0.003, 0.015)  # log-uniform
-    floor_dampratio_range: tuple[float, float] = (0.5, 1.0)
-    shard_size: int = 50
-    fixed_command: tuple[float, float, float] | None = None
+    torso_height_range: tuple[float, float] = param((0.94, 1.00), ge=0, length=2)
+    swing_apex_range: tuple[float, float] = param((0.05, 0.10), ge=0, length=2)
+    floor_timeconst_range: tuple[float, float] = param((0.003, 0.015), ge=0, length=2)  # log-uniform
+    floor_dampratio_range: tuple[float, float] = param((0.5, 1.0), ge=0, length=2)
+    shard_size: int = param(50, ge=1, integer=True)
+    fixed_command: tuple[float, float, float] | None = param(None, length=3, optional=True)
     # recovery data (DART-style noise injection): per episode a σ is drawn from action_noise_levels; the executed
     # target is the teacher's target plus Ornstein-Uhlenbeck noise (stationary std σ [rad], time constant τ [s])
     # on every joint, while the recorded action stays the teacher's clean target
-    action_noise_levels: tuple[float, ...] = (0.0,)
-    action_noise_tau: float = 0.1
+    action_noise_levels: tuple[float, ...] = param((0.0,), ge=0, length=-1, unit="rad")
+    action_noise_tau: float = param(0.1, gt=0, unit="s")
     # start states: per episode a zero-command warm-up is drawn from warmup_levels (0 = start walking from rest at
     # t = 0); empty = every episode uses ``warmup``
     warmup_levels: tuple[float, ...] = ()
     # perturbed starts: in this share of the episodes every actuated joint starts at the ``stand`` keyframe plus
     # N(0, start_perturbation²) [rad] (clipped to its range); the teacher has to catch the pose before walking
-    perturbed_start_fraction: float = 0.0
-    start_perturbation: float = 0.03
+    perturbed_start_fraction: float = param(0.0, ge=0, le=1)
+    start_perturbation: float = param(0.03, ge=0, le=0.5, unit="rad")
 
-    def __post_init__(self):
-        if self.source not in SOURCES:
-            raise ConfigError(f"RolloutConfig.source: unknown source {self.source!r}; expected one of {SOURCES}")
-        if self.episodes < 1:
-            raise ConfigError(f"RolloutConfig.episodes: {self.episodes!r}; expected >= 1")
-        for name in ("push_probability", "perturbed_start_fraction"):
-            if not (0.0 <= getattr(self, name) <= 1.0):
-                raise ConfigError(f"RolloutConfig.{name}: {getattr(self, name)!r}; expected [0, 1]")
-        if not (np.isfinite(self.start_perturbation) and 0 <= self.start_perturbation <= 0.5):
-            raise ConfigError(f"RolloutConfig.start_perturbation: {self.start_perturbation!r}; expected [0, 0.5] rad")
+    def _cross_checks(self):
         for w in (self.warmup, *self.warmup_levels):
             if not (np.isfinite(w) and 0 <= w < self.env.episode_seconds):
                 raise ConfigError(f"RolloutConfig.warmup: {w!r} s; expected [0, {self.env.episode_seconds}) "
                                   "(0 = start walking at t = 0)")
-        if not self.action_noise_levels or not all(np.isfinite(v) and v >= 0 for v in self.action_noise_levels):
-            raise ConfigError(f"RolloutConfig.action_noise_levels: {self.action_noise_levels!r}; expected one or "
-                              "more finite sigmas >= 0 [rad]")
-        if not (np.isfinite(self.action_noise_tau) and self.action_noise_tau > 0):
-            raise ConfigError(f"RolloutConfig.action_noise_tau: {self.action_noise_tau!r}; expected > 0 s")
-        if self.shard_size < 1:
-            raise ConfigError(f"RolloutConfig.shard_size: {self.shard_size!r}; expected >= 1")
-        if self.command_changes < 0:
-            raise ConfigError(f"RolloutConfig.command_changes: {self.command_changes!r}; expected >= 0")
         for name in ("torso_height_range", "swing_apex_range", "floor_timeconst_range", "floor_dampratio_range",
                      "push_force", "push_window"):
             lo, hi = getattr(self, name)
-            if not (0 <= lo <= hi):
+            if not lo <= hi:
                 raise ConfigError(f"RolloutConfig.{name}: {(lo, hi)!r}; expected 0 <= lo <= hi")
-        if self.fixed_command is not None and (len(self.fixed_command) != 3
-                                               or not np.all(np.isfinite(self.fixed_command))):
-            raise ConfigError(f"RolloutConfig.fixed_command: {self.fixed_command!r}; expected 3 finite numbers")
 
     @classmethod
     def for_source(cls, source: str, preset: str | None = None) -> RolloutConfig:

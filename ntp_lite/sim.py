@@ -27,7 +27,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ntp_lite.config import ConfigError, Presets
+from ntp_lite.config import ConfigError, Presets, param
 from ntp_lite.geometry import projected_gravity, yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_DIM, OBS_FIELDS, make_observation
 from ntp_lite.robot import Indices, RobotConfig, build_model
@@ -39,24 +39,18 @@ class EnvConfig(Presets):
 
     robot: RobotConfig = field(default_factory=RobotConfig)
     control_dt: float = 0.02  # 50 Hz
-    episode_seconds: float = 10.0
-    command_tau: float = 0.15  # command low-pass time constant [s]; 0 = no filter
+    episode_seconds: float = param(10.0, gt=0, unit="s")
+    command_tau: float = param(0.15, ge=0, unit="s")  # command low-pass time constant [s]; 0 = no filter
     fall_height: float = 0.6  # base z below this = fall [m]
-    max_tilt: float = np.deg2rad(60.0)  # torso tilt beyond this = fall [rad]
+    max_tilt: float = param(np.deg2rad(60.0), gt=0, lt=np.pi, unit="rad")  # torso tilt beyond this = fall [rad]
     render_width: int = 320
     render_height: int = 240
 
-    def __post_init__(self):
+    def _cross_checks(self):
         n = self.control_dt / self.robot.timestep
         if self.control_dt <= 0 or abs(n - round(n)) > 1e-9:
             raise ConfigError(f"EnvConfig.control_dt: {self.control_dt!r} must be a positive multiple of the "
                               f"physics timestep {self.robot.timestep}")
-        if self.episode_seconds <= 0:
-            raise ConfigError(f"EnvConfig.episode_seconds: {self.episode_seconds!r}; expected > 0")
-        if self.command_tau < 0:
-            raise ConfigError(f"EnvConfig.command_tau: {self.command_tau!r}; expected >= 0")
-        if not (0 < self.max_tilt < np.pi):
-            raise ConfigError(f"EnvConfig.max_tilt: {self.max_tilt!r}; expected (0, pi) rad")
 
     @property
     def substeps(self) -> int:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from ntp_lite.config import ConfigError, Presets
+from ntp_lite.config import ConfigError, Presets, param
 from ntp_lite.geometry import rz, yaw_of
 from ntp_lite.robot import ACTUATED_JOINTS, LEG_ACTUATED, SERVO_GAINS, TARSUS_C0, Indices
 
@@ -41,16 +41,16 @@ G = 9.81
 class TeacherConfig(Presets):
     """Controller parameters. Lengths [m], times [s], torques [N·m]."""
 
-    step_period: float = 0.36  # T; a multiple of the 20 ms tick
-    step_width: float = 0.30  # w
-    torso_height: float = 0.98  # z_b, torso origin above the stance sole
-    alip_height: float = 0.92  # H (= z_b - 0.06)
-    swing_apex: float = 0.08  # h_c
-    swing_land: float = 0.8  # s_land
+    step_period: float = param(0.36, gt=0, unit="s")  # T; a multiple of the 20 ms tick
+    step_width: float = param(0.30, gt=0, unit="m")  # w
+    torso_height: float = param(0.98, gt=0, unit="m")  # z_b, torso origin above the stance sole
+    alip_height: float = param(0.92, gt=0, unit="m")  # H (= z_b - 0.06)
+    swing_apex: float = param(0.08, ge=0, le=0.15, unit="m")  # h_c
+    swing_land: float = param(0.8, gt=0)  # s_land
     touchdown_after: float = 0.5
     max_step_x: float = 0.45
-    step_y_range: tuple[float, float] = (0.10, 0.50)
-    ik_damping: float = 1e-4
+    step_y_range: tuple[float, float] = param((0.10, 0.50), gt=0, length=2, unit="m")
+    ik_damping: float = param(1e-4, gt=0)
     ik_iterations: int = 15
     ik_step_clip: float = 0.3
     ik_tolerance: float = 1e-4
@@ -64,34 +64,23 @@ class TeacherConfig(Presets):
     integrator_start: float = 0.0  # [s]
     arm_swing_gain: float = 0.6  # shoulder-pitch counter-swing per rad of opposite hip-pitch deviation
     arm_swing_limit: float = 0.2  # [rad]
-    slew_linear: float = 10.0  # command slew limit [m/s²] (after the env's 0.15 s low-pass)
-    slew_yaw: float = 10.0  # [rad/s²]
+    slew_linear: float = param(10.0, gt=0)  # command slew limit [m/s²] (after the env's 0.15 s low-pass)
+    slew_yaw: float = param(10.0, gt=0)  # [rad/s²]
     # task-space feedback on the swing foot: the IK target is the planned point plus swing_feedback × (last tick's
     # target − the foot's measured position), so servo lag and joint errors are corrected within the step
     # (README, "The teacher's basin": OU σ 0.03 rad, 42 / 60 falls without, 12 / 60 with 1.0)
-    swing_feedback: float = 1.0
+    swing_feedback: float = param(1.0, ge=0, le=3)
     # step-time adaptation: while the planned foothold is clipped (beyond max_step_x or step_y_range, or crossing)
     # the gait clock runs (1 + step_hurry) times faster, so the foot lands before the state drifts further
-    step_hurry: float = 0.6
-    hurry_after_steps: int = 4  # not in the first steps from rest: their footholds clip while the gait starts
+    step_hurry: float = param(0.6, ge=0, le=3)
+    # not in the first steps from rest: their footholds clip while the gait starts
+    hurry_after_steps: int = param(4, ge=0, integer=True)
 
-    def __post_init__(self):
-        for name in ("step_period", "step_width", "torso_height", "alip_height", "swing_land", "ik_damping",
-                     "slew_linear", "slew_yaw"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"TeacherConfig.{name}: {getattr(self, name)!r}; expected > 0")
-        if not (0.0 <= self.swing_apex <= 0.15):
-            raise ConfigError(f"TeacherConfig.swing_apex: {self.swing_apex!r}; expected [0, 0.15] m")
+    def _cross_checks(self):
         if self.alip_height >= self.torso_height + 0.05:
             raise ConfigError(f"TeacherConfig.alip_height: {self.alip_height!r} must be below torso_height")
-        if not (isinstance(self.hurry_after_steps, int) and self.hurry_after_steps >= 0):
-            raise ConfigError(f"TeacherConfig.hurry_after_steps: {self.hurry_after_steps!r}; expected an int >= 0")
-        if not (0.0 <= self.step_hurry <= 3.0):
-            raise ConfigError(f"TeacherConfig.step_hurry: {self.step_hurry!r}; expected [0, 3]")
-        if not (0.0 <= self.swing_feedback <= 3.0):
-            raise ConfigError(f"TeacherConfig.swing_feedback: {self.swing_feedback!r}; expected [0, 3]")
         lo, hi = self.step_y_range
-        if not (0 < lo < hi):
+        if not lo < hi:
             raise ConfigError(f"TeacherConfig.step_y_range: {self.step_y_range!r}; expected 0 < lo < hi")
 
 

@@ -41,6 +41,7 @@ from ntp_lite.config import (
     atomic_write_text,
     config_hash,
     for_preset,
+    param,
     stage_dir,
     to_dict,
     write_config_json,
@@ -62,56 +63,35 @@ class TrainConfig(Presets):
     """Everything that determines a training run (the data aside). Stored beside every checkpoint."""
 
     model: ModelConfig = field(default_factory=ModelConfig.default)
-    steps: int = 4000  # optimizer steps (the whole run, both stages when staged)
-    batch_size: int = 64  # windows per step (global: split across torchrun processes)
-    lr: float = 1e-3  # peak learning rate
-    min_lr_ratio: float = 0.1  # cosine decays to lr * min_lr_ratio
-    warmup_steps: int = 200  # linear warm-up (restarted for the fine-tuning stage)
-    weight_decay: float = 0.01  # AdamW, on matrices only (not biases, norms, the mask token)
-    betas: tuple[float, float] = (0.9, 0.95)
-    grad_clip: float = 1.0  # max global gradient norm; 0 disables
+    steps: int = param(4000, ge=1, integer=True)  # optimizer steps (the whole run, both stages when staged)
+    batch_size: int = param(64, ge=1, integer=True)  # windows per step (global: split across torchrun processes)
+    lr: float = param(1e-3, gt=0)  # peak learning rate
+    min_lr_ratio: float = param(0.1, ge=0, le=1)  # cosine decays to lr * min_lr_ratio
+    warmup_steps: int = param(200, ge=0, integer=True)  # linear warm-up (restarted for the fine-tuning stage)
+    weight_decay: float = param(0.01, ge=0)  # AdamW, on matrices only (not biases, norms, the mask token)
+    betas: tuple[float, float] = param((0.9, 0.95), ge=0, lt=1, length=2)
+    grad_clip: float = param(1.0, ge=0)  # max global gradient norm; 0 disables
     staged: bool = False  # False: joint training; True: pre-train on observations, then fine-tune with actions
-    pretrain_fraction: float = 0.5  # share of the steps spent pre-training when staged
-    val_fraction: float = 0.1  # share of the validation pool's episodes held out (0: no validation)
-    val_max_windows: int = 4096  # validation windows (a fixed, seeded subset when there are more)
-    seed: int = 0
-    device: str = "auto"  # "auto" = CUDA when present, else CPU
-    threads: int = 0  # torch CPU threads per process; 0 = min(2, cores), one each under torchrun. Tiny models
+    pretrain_fraction: float = param(0.5, ge=0, le=1)  # share of the steps spent pre-training when staged
+    # share of the validation pool's episodes held out (0: no validation)
+    val_fraction: float = param(0.1, ge=0, le=0.9)
+    # validation windows (a fixed, seeded subset when there are more)
+    val_max_windows: int = param(4096, ge=1, integer=True)
+    seed: int = param(0, ge=0, integer=True)
+    device: str = param("auto", choices=DEVICES)  # "auto" = CUDA when present, else CPU
+    # torch CPU threads per process; 0 = min(2, cores), one each under torchrun. Tiny models
+    threads: int = param(0, ge=0, integer=True)
     #                   run fastest on one thread (more only adds synchronisation, badly so on a busy machine)
     # std (normalised units) of Gaussian noise on the previous-action inputs ā_t during training (0 = off): the
     # student then cannot just copy its last action, and sees contexts like the imperfect ones it makes itself
-    action_input_noise: float = 0.0
-    log_interval: int = 50
-    eval_interval: int = 500
-    ckpt_interval: int = 500
+    action_input_noise: float = param(0.0, ge=0, le=5)
+    log_interval: int = param(50, ge=1, integer=True)
+    eval_interval: int = param(500, ge=1, integer=True)
+    ckpt_interval: int = param(500, ge=1, integer=True)
 
-    def __post_init__(self) -> None:
+    def _cross_checks(self) -> None:
         if not isinstance(self.model, ModelConfig):
             raise ConfigError(f"TrainConfig.model: expected a ModelConfig, got {type(self.model).__name__}")
-        for name in ("steps", "batch_size", "log_interval", "eval_interval", "ckpt_interval", "val_max_windows"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"TrainConfig.{name}: expected a positive int, got {v!r}")
-        for name in ("warmup_steps", "threads", "seed"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ConfigError(f"TrainConfig.{name}: expected an int >= 0, got {v!r}")
-        if not (isinstance(self.action_input_noise, (int, float)) and 0 <= self.action_input_noise <= 5):
-            raise ConfigError(f"TrainConfig.action_input_noise: expected [0, 5], got {self.action_input_noise!r}")
-        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
-            raise ConfigError(f"TrainConfig.lr: expected > 0, got {self.lr!r}")
-        for name, lo, hi in (("min_lr_ratio", 0.0, 1.0), ("val_fraction", 0.0, 0.9),
-                             ("pretrain_fraction", 0.0, 1.0)):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and lo <= v <= hi):
-                raise ConfigError(f"TrainConfig.{name}: expected {lo} <= value <= {hi}, got {v!r}")
-        if self.weight_decay < 0 or self.grad_clip < 0:
-            raise ConfigError(f"TrainConfig.weight_decay/grad_clip: expected >= 0, got {self.weight_decay!r}, "
-                              f"{self.grad_clip!r}")
-        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
-            raise ConfigError(f"TrainConfig.betas: expected two values in [0, 1), got {self.betas!r}")
-        if self.device not in DEVICES:
-            raise ConfigError(f"TrainConfig.device: unknown device {self.device!r}; expected one of {DEVICES}")
 
     @classmethod
     def tiny(cls) -> TrainConfig:

@@ -151,7 +151,7 @@ def test_mismatched_dimensions_and_unknown_variants_are_clear_errors(tmp_path, d
     ckpt = save_checkpoint(tmp_path / "ckpt48", model, torch.optim.AdamW(model.parameters()), norm, cfg, 0, "x")
     with pytest.raises(TrainError, match=r"observation.state.*expects 48.*ckpt48"):
         check_data_fits(ckpt, [data])
-    with pytest.raises(ConfigError, match="token_layout: unknown variant 'interleaved'"):
+    with pytest.raises(ConfigError, match="token_layout: expected one of .*got 'interleaved'"):
         cli.main(["train", "--data", str(data), "--layout", "interleaved", "--out", str(tmp_path)])
     with pytest.raises(ConfigError, match="size"):
         cli.main(["train", "--data", str(data), "--size", "huge", "--out", str(tmp_path)])

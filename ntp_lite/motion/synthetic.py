@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, Presets
+from ntp_lite.config import ConfigError, Presets, param
 from ntp_lite.geometry import rodrigues, rx, ry, rz
 from ntp_lite.motion.clip import GRAVITY, KEYPOINTS, KP, MotionClip, MotionError, canonicalize
 from ntp_lite.motion.sources import ClipRequest, MotionSource, register
@@ -97,58 +97,31 @@ class GaitConfig(Presets):
     duty_walk / duty_run: stance fraction.
     """
 
-    duration_s: float = 10.0
-    fps: float = 100.0
-    kinds: tuple[str, ...] = GAIT_KINDS
-    kind_weights: tuple[float, ...] = (0.4, 0.2, 0.08, 0.08, 0.08, 0.16)
-    walk_speed: tuple[float, float] = (0.3, 1.6)
+    duration_s: float = param(10.0, ge=0.5, le=600, unit="s")
+    fps: float = param(100.0, ge=20, le=1000, unit="Hz")
+    kinds: tuple[str, ...] = param(GAIT_KINDS, choices=GAIT_KINDS, length=-1)
+    kind_weights: tuple[float, ...] = param((0.4, 0.2, 0.08, 0.08, 0.08, 0.16), ge=0, length=-1)
+    walk_speed: tuple[float, float] = param((0.3, 1.6), ge=0.1, le=2.0, length=2, unit="m/s")
     slow_bias: float = 1.5
-    run_speed: tuple[float, float] = (2.2, 3.0)
-    side_speed: tuple[float, float] = (0.1, 0.35)
-    max_yaw_rate: float = 0.8
-    height_mean: float = 1.72
-    height_sd: float = 0.07
+    run_speed: tuple[float, float] = param((2.2, 3.0), ge=1.8, le=5.0, length=2, unit="m/s")
+    side_speed: tuple[float, float] = param((0.1, 0.35), ge=0.02, le=0.6, length=2, unit="m/s")
+    max_yaw_rate: float = param(0.8, ge=0, le=1.6, unit="rad/s")
+    height_mean: float = param(1.72, ge=1.4, le=2.0, unit="m")
+    height_sd: float = param(0.07, ge=0, unit="m")
     segment_jitter: float = 0.03
     offset_sd_deg: float = 2.5
     stride_noise_deg: float = 1.5
-    duty_walk: float = 0.61
-    duty_run: float = 0.38
+    duty_walk: float = param(0.61, ge=0.5, le=0.75)
+    duty_run: float = param(0.38, ge=0.25, le=0.5)
 
-    def __post_init__(self):
-        if not (0.5 <= self.duration_s <= 600):
-            raise ConfigError(f"GaitConfig.duration_s: {self.duration_s!r}; expected [0.5, 600] s")
-        if not (20 <= self.fps <= 1000):
-            raise ConfigError(f"GaitConfig.fps: {self.fps!r}; expected [20, 1000] Hz")
-        bad = [k for k in self.kinds if k not in GAIT_KINDS]
-        if bad or not self.kinds:
-            raise ConfigError(
-                f"GaitConfig.kinds: {self.kinds!r}; expected a non-empty subset of {GAIT_KINDS}"
-            )
-        if (
-            len(self.kind_weights) != len(self.kinds)
-            or min(self.kind_weights) < 0
-            or sum(self.kind_weights) <= 0
-        ):
-            raise ConfigError(
-                f"GaitConfig.kind_weights: {self.kind_weights!r}; expected {len(self.kinds)} "
-                "non-negative weights with a positive sum"
-            )
-        for name, lo_hi, lim in (
-            ("walk_speed", self.walk_speed, (0.1, 2.0)),
-            ("run_speed", self.run_speed, (1.8, 5.0)),
-            ("side_speed", self.side_speed, (0.02, 0.6)),
-        ):
-            if not (lim[0] <= lo_hi[0] <= lo_hi[1] <= lim[1]):
-                raise ConfigError(f"GaitConfig.{name}: {lo_hi!r}; expected lo <= hi within {lim}")
-        if not (0 <= self.max_yaw_rate <= 1.6):
-            raise ConfigError(f"GaitConfig.max_yaw_rate: {self.max_yaw_rate!r}; expected [0, 1.6] rad/s")
-        if not (1.4 <= self.height_mean <= 2.0) or self.height_sd < 0:
-            raise ConfigError(f"GaitConfig.height_mean/height_sd: {self.height_mean!r}/{self.height_sd!r}")
-        if not (0.5 <= self.duty_walk <= 0.75) or not (0.25 <= self.duty_run <= 0.5):
-            raise ConfigError(
-                f"GaitConfig.duty_walk/duty_run: {self.duty_walk!r}/{self.duty_run!r}; expected "
-                "[0.5, 0.75] and [0.25, 0.5]"
-            )
+    def _cross_checks(self):
+        if len(self.kind_weights) != len(self.kinds) or sum(self.kind_weights) <= 0:
+            raise ConfigError(f"GaitConfig.kind_weights: {self.kind_weights!r}; expected {len(self.kinds)} "
+                              "non-negative weights with a positive sum")
+        for name in ("walk_speed", "run_speed", "side_speed"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi:
+                raise ConfigError(f"GaitConfig.{name}: {(lo, hi)!r}; expected lo <= hi")
 
     @classmethod
     def tiny(cls) -> GaitConfig:

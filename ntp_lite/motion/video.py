@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, Presets
+from ntp_lite.config import Presets, param
 from ntp_lite.geometry import rodrigues
 from ntp_lite.motion.clip import _LR_PAIRS, KP, MotionClip, resample
 from ntp_lite.motion.sources import ClipRequest, MotionSource, register
@@ -30,51 +30,24 @@ class VideoNoiseConfig(Presets):
     max 30); smooth_sigma: tracker smoothing [frames] (0 = none).
     """
 
-    fps_choices: tuple[float, ...] = (24.0, 25.0, 30.0)
-    sigma_xy: float = 0.02
-    depth_factor: float = 2.5
-    white_frac: float = 0.3
-    ar_rho: float = 0.9
-    limb_depth_offset: float = 0.02
-    bone_scale_sd: float = 0.05
-    scale_sd: float = 0.1
-    drift_sd: float = 0.003
-    depth_jitter: float = 0.005
+    fps_choices: tuple[float, ...] = param((24.0, 25.0, 30.0), gt=0, length=-1, unit="Hz")
+    sigma_xy: float = param(0.02, ge=0)
+    depth_factor: float = param(2.5, ge=1)
+    white_frac: float = param(0.3, ge=0, le=1)
+    ar_rho: float = param(0.9, ge=0, lt=1)
+    limb_depth_offset: float = param(0.02, ge=0)
+    bone_scale_sd: float = param(0.05, ge=0)
+    scale_sd: float = param(0.1, ge=0)
+    drift_sd: float = param(0.003, ge=0)
+    depth_jitter: float = param(0.005, ge=0)
     camera_distance: tuple[float, float] = (3.0, 12.0)
     tilt_deg: tuple[float, float] = (1.0, 5.0)
     height_offset: tuple[float, float] = (0.03, 0.08)
-    swap_rate: float = 0.0075
+    swap_rate: float = param(0.0075, ge=0, lt=0.2)
     swap_len: tuple[int, int] = (2, 10)
-    drop_rate: float = 0.03
-    burst_rate: float = 0.003
-    smooth_sigma: float = 1.0
-
-    def __post_init__(self):
-        for name in (
-            "sigma_xy",
-            "limb_depth_offset",
-            "bone_scale_sd",
-            "scale_sd",
-            "drift_sd",
-            "depth_jitter",
-            "swap_rate",
-            "drop_rate",
-            "burst_rate",
-            "smooth_sigma",
-        ):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"VideoNoiseConfig.{name}: {getattr(self, name)!r}; expected >= 0")
-        if not self.fps_choices or min(self.fps_choices) <= 0:
-            raise ConfigError(f"VideoNoiseConfig.fps_choices: {self.fps_choices!r}; expected positive rates")
-        if not (0 <= self.white_frac <= 1) or not (0 <= self.ar_rho < 1):
-            raise ConfigError(f"VideoNoiseConfig.white_frac/ar_rho: {self.white_frac!r}/{self.ar_rho!r}")
-        if self.depth_factor < 1:
-            raise ConfigError(f"VideoNoiseConfig.depth_factor: {self.depth_factor!r}; expected >= 1")
-        if self.drop_rate >= 0.5 or self.swap_rate >= 0.2:
-            raise ConfigError(
-                f"VideoNoiseConfig.drop_rate/swap_rate: {self.drop_rate!r}/{self.swap_rate!r} too big"
-            )
-
+    drop_rate: float = param(0.03, ge=0, lt=0.5)
+    burst_rate: float = param(0.003, ge=0)
+    smooth_sigma: float = param(1.0, ge=0)
 
 def _ar_noise(rng, shape, rho, white_frac):
     """Unit-variance noise along axis 0: white_frac share white, the rest AR(1) with coefficient rho."""

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, NtpLiteError, Presets
+from ntp_lite.config import ConfigError, NtpLiteError, Presets, param
 from ntp_lite.geometry import quat_xyzw_to_mat, rz
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import KP, MotionClip, repair_lr_swaps, resample
@@ -77,8 +77,9 @@ class RetargetConfig(Presets):
     keypoint error); video_max_error_m / video_max_cost: video filter caps (normalised cost).
     """
 
-    fps: float = 50.0
-    w_points: tuple[float, ...] = (50.0, 50.0, 100.0, 100.0, 2.0, 2.0, 5.0, 5.0, 5.0, 5.0)
+    fps: float = param(50.0, choices=(50.0,))  # the dataset rate [Hz]
+    w_points: tuple[float, ...] = param((50.0, 50.0, 100.0, 100.0, 2.0, 2.0, 5.0, 5.0, 5.0, 5.0), ge=0,
+                                        length=len(TRACKED))
     w_torso_yaw: float = 20.0
     w_torso_tilt: float = 5.0
     w_foot_yaw: float = 20.0
@@ -94,11 +95,11 @@ class RetargetConfig(Presets):
     w_limits: float = 1e4
     limit_margin: float = 0.02
     vel_margin: float = 0.3
-    ik_iters: int = 3
+    ik_iters: int = param(3, ge=1, integer=True)
     ik_damping: float = 1e-2
     traj_iters: int = 5
-    traj_rtol: float = 0.01
-    robust_loss: str = "huber"
+    traj_rtol: float = param(0.01, gt=0, lt=1)
+    robust_loss: str = param("huber", choices=("huber", "cauchy"))
     robust_m: float = 0.0
     video_robust_m: float = 0.04
     video_lam_a: float = 1e-3
@@ -110,23 +111,11 @@ class RetargetConfig(Presets):
     single_thread_blas: bool = True
     robot: RobotConfig = dataclasses.field(default_factory=RobotConfig)
 
-    def __post_init__(self):
-        if len(self.w_points) != len(TRACKED) or min(self.w_points) < 0:
-            raise ConfigError(
-                f"RetargetConfig.w_points: {self.w_points!r}; expected {len(TRACKED)} weights >= 0"
-            )
-        for f in dataclasses.fields(self):
+    def _cross_checks(self):
+        for f in dataclasses.fields(self):  # every weight, margin and cap is >= 0
             v = getattr(self, f.name)
             if isinstance(v, (int, float)) and not isinstance(v, bool) and v < 0:
-                raise ConfigError(f"RetargetConfig.{f.name}: {v!r}; expected >= 0")
-        if self.fps != 50.0:
-            raise ConfigError(f"RetargetConfig.fps: {self.fps!r}; the dataset rate is 50 Hz")
-        if self.ik_iters < 1:
-            raise ConfigError(f"RetargetConfig.ik_iters: {self.ik_iters!r}; expected >= 1")
-        if self.robust_loss not in ("huber", "cauchy"):
-            raise ConfigError(f"RetargetConfig.robust_loss: {self.robust_loss!r}; expected 'huber' or 'cauchy'")
-        if not (0 < self.traj_rtol < 1):
-            raise ConfigError(f"RetargetConfig.traj_rtol: {self.traj_rtol!r}; expected in (0, 1)")
+                raise ConfigError(f"RetargetConfig.{f.name}: expected >= 0, got {v!r}")
 
     @classmethod
     def paper(cls) -> RetargetConfig:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, stage_dir, to_dict
+from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, param, stage_dir, to_dict
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import SOURCES, ClipRequest, MotionClip, MotionError, clip_for, get_source
 from ntp_lite.retarget.observe import observations
@@ -25,22 +25,16 @@ class RetargetRunConfig(Presets):
     :func:`run`, not part of what is produced)."""
 
     source: str = "synthetic"
-    clips: int = 24
-    clip_seconds: float = 10.0
-    shard_size: int = 8
+    clips: int = param(24, ge=1, integer=True)
+    clip_seconds: float = param(10.0, ge=1, le=120, unit="s")
+    shard_size: int = param(8, ge=1, integer=True)
     retarget: RetargetConfig = dataclasses.field(default_factory=RetargetConfig)
 
-    def __post_init__(self):
-        if self.source not in SOURCES:
+    def _cross_checks(self):
+        if self.source not in SOURCES:  # the registry fills at import, so the check is not declared
             raise ConfigError(
                 f"RetargetRunConfig.source: unknown source {self.source!r}; expected one of {tuple(SOURCES)}"
             )
-        if self.clips < 1:
-            raise ConfigError(f"RetargetRunConfig.clips: {self.clips!r}; expected >= 1")
-        if not (1.0 <= self.clip_seconds <= 120.0):
-            raise ConfigError(f"RetargetRunConfig.clip_seconds: {self.clip_seconds!r}; expected [1, 120] s")
-        if self.shard_size < 1:
-            raise ConfigError(f"RetargetRunConfig.shard_size: {self.shard_size!r}; expected >= 1")
 
     @classmethod
     def tiny(cls) -> RetargetRunConfig:
