@@ -22,29 +22,23 @@ Keypoint error = distance between a robot point and its scaled human target, ove
 ankles -> toe-pitch joints, shoulders, elbows, wrists -> hand sites) and valid frames.
 """
 
-# the solver, what its trajectories look like (observations, rendering) and the stage; the package re-exports them
+# the targets (scaling), the solver and its numerics, what its trajectories look like (observations, rendering) and
+# the stage; the package re-exports them
+from ntp_lite.retarget.numerics import (  # noqa: F401
+    _block_tridiag_solve,
+    limit_blas_threads,
+    robust_rho,
+    robust_weights,
+)
 from ntp_lite.retarget.observe import (  # noqa: F401
     mujoco_qpos,
     observations,
     render_trajectory,
 )
 from ntp_lite.retarget.solver import (  # noqa: F401
-    ARM_POINTS,
-    LEG_POINTS,
-    TOE_HEIGHT,
-    TRACKED,
-    VELOCITY_LIMITS,
     RetargetConfig,
     Retargeter,
-    RetargetError,
     RetargetResult,
-    Targets,
-    _block_tridiag_solve,
-    limit_blas_threads,
-    robust_rho,
-    robust_weights,
-    scale_targets,
-    time_scale_clip,
 )
 from ntp_lite.retarget.stage import (  # noqa: F401
     RetargetRunConfig,
@@ -54,4 +48,15 @@ from ntp_lite.retarget.stage import (  # noqa: F401
     run,
     run_cli,
     summarize,
+)
+from ntp_lite.retarget.targets import (  # noqa: F401
+    ARM_POINTS,
+    LEG_POINTS,
+    TOE_HEIGHT,
+    TRACKED,
+    VELOCITY_LIMITS,
+    RetargetError,
+    Targets,
+    scale_targets,
+    time_scale_clip,
 )

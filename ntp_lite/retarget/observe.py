@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from ntp_lite.geometry import projected_gravity, quat_wxyz_to_mat, quat_xyzw_to_wxyz, yaw_of
-from ntp_lite.retarget.solver import Retargeter, RetargetError
+from ntp_lite.retarget.solver import Retargeter
+from ntp_lite.retarget.targets import RetargetError
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""The retargeting solver: scaling to the robot, per-frame IK and the whole-trajectory optimisation."""
+"""The retargeting solver: per-frame IK and the whole-trajectory optimisation over scaled targets (``targets``),
+with batched forward kinematics and the numerics in ``numerics``."""
 
 from __future__ import annotations
 
@@ -9,53 +10,31 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, NtpLiteError, Presets, param
+from ntp_lite.config import ConfigError, Presets, param
 from ntp_lite.geometry import quat_xyzw_to_mat, rz
 from ntp_lite.layout import ACTION_DIM
-from ntp_lite.motion import KP, MotionClip, repair_lr_swaps, resample
-from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
-
-#: Robot points tracked, with the human keypoint each follows. Joint names = joint origins; others = sites.
-TRACKED: tuple[tuple[str, str], ...] = (
-    ("left_hip_pitch", "l_hip"),
-    ("right_hip_pitch", "r_hip"),
-    ("left_toe_pitch", "l_ankle"),
-    ("right_toe_pitch", "r_ankle"),
-    ("left_shoulder_roll", "l_shoulder"),
-    ("right_shoulder_roll", "r_shoulder"),
-    ("left_elbow", "l_elbow"),
-    ("right_elbow", "r_elbow"),
-    ("left_hand", "l_wrist"),
-    ("right_hand", "r_wrist"),
+from ntp_lite.motion import MotionClip
+from ntp_lite.retarget.numerics import (
+    _block_tridiag_solve,
+    _log3_many,
+    _skew_many,
+    limit_blas_threads,
+    robust_rho,
+    robust_weights,
 )
-LEG_POINTS = (0, 1, 2, 3)
-ARM_POINTS = (4, 5, 6, 7, 8, 9)
-#: Joint velocity limits [rad/s] by joint type (toes: kit choice 6).
-VELOCITY_LIMITS = {
-    "hip_roll": 4.58,
-    "hip_yaw": 7.33,
-    "hip_pitch": 8.51,
-    "knee": 8.51,
-    "toe_pitch": 6.0,
-    "toe_roll": 6.0,
-    "shoulder_roll": 4.58,
-    "shoulder_pitch": 4.58,
-    "shoulder_yaw": 7.33,
-    "elbow": 4.58,
-}
-TOE_HEIGHT = 0.066  # toe-pitch joint above the sole [m]
-# Digit segment lengths (nominal; robot.py tables): hip-pitch -> shoulder-roll height, shoulder -> elbow -> hand.
-_DIGIT_LEG = 0.818
-_DIGIT_HIP_W = 0.200
-_DIGIT_SHOULDER_W = 0.240
-_DIGIT_TORSO = 0.518
-_DIGIT_UPPER_ARM = 0.380
-_DIGIT_FOREARM = 0.353
-_FOOT_CORNERS = np.array([[sx * 0.1175 - 0.0016, sy * 0.040, -0.066] for sx in (-1, 1) for sy in (-1, 1)])
-
-
-class RetargetError(NtpLiteError, RuntimeError):
-    """Retargeting failed for a clip (unreachable targets, no valid frames); names the clip and the reason."""
+from ntp_lite.retarget.targets import (
+    _FOOT_CORNERS,
+    ARM_POINTS,
+    LEG_POINTS,
+    TRACKED,
+    VELOCITY_LIMITS,
+    RetargetError,
+    Targets,
+    _fill,
+    scale_targets,
+    time_scale_clip,
+)
+from ntp_lite.robot import ACTUATED_JOINTS, TARSUS_C0, RobotConfig, export_xml
 
 
 @dataclass(frozen=True)
@@ -120,159 +99,6 @@ class RetargetConfig(Presets):
     @classmethod
     def paper(cls) -> RetargetConfig:
         return cls(traj_iters=12, traj_rtol=1e-4)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-@dataclass
-class Targets:
-    """Scaled human targets at 50 Hz. points (T, 10, 3) [m] for :data:`TRACKED`; point_valid (T, 10);
-    torso_yaw (T,) [rad]; foot_yaw (T, 2) [rad]; contact (T, 2); scales: the per-clip factors."""
-
-    points: np.ndarray
-    point_valid: np.ndarray
-    torso_yaw: np.ndarray
-    foot_yaw: np.ndarray
-    contact: np.ndarray
-    scales: dict
-
-    @property
-    def n_frames(self) -> int:
-        return len(self.points)
-
-
-def _smooth(x, sigma):
-    from scipy.ndimage import gaussian_filter1d
-
-    return gaussian_filter1d(x, sigma, axis=0, mode="nearest") if sigma > 0 else x
-
-
-def _fill(x, ok):
-    """Linear interpolation of (T, ...) ``x`` over frames where ``ok`` is False (edges: nearest)."""
-    if ok.all() or not ok.any():
-        return x
-    t = np.arange(len(x))
-    flat = x.reshape(len(x), -1).copy()
-    for j in range(flat.shape[1]):
-        flat[~ok, j] = np.interp(t[~ok], t[ok], flat[ok, j])
-    return flat.reshape(x.shape)
-
-
-def _pin_stance(p: np.ndarray, contact: np.ndarray, ramp: int) -> np.ndarray:
-    """(T, 3) ankle targets with each stance segment replaced by its median xy at ``TOE_HEIGHT``, blended
-    linearly over ``ramp`` frames at both ends. A flat, non-sliding robot foot cannot follow the human ankle's
-    heel-to-toe roll, so the stance target is where the foot rests."""
-    out = p.copy()
-    T = len(p)
-    c = np.r_[False, contact, False].astype(int)
-    starts, stops = np.flatnonzero(np.diff(c) == 1), np.flatnonzero(np.diff(c) == -1)
-    for a, b in zip(starts, stops, strict=True):
-        pinned = np.r_[np.median(p[a:b, :2], axis=0), TOE_HEIGHT]
-        t = np.arange(max(0, a - ramp), min(T, b + ramp))
-        w = np.clip(np.minimum(t - a + 1, b - t) / ramp, 0, 1)[:, None] if b - a > 0 else np.ones((len(t), 1))
-        w = np.clip(np.minimum((t - (a - ramp)) / ramp, ((b + ramp) - 1 - t) / ramp), 0, 1)[:, None]
-        out[t] = (1 - w) * out[t] + w * pinned
-    return out
-
-
-def scale_targets(clip: MotionClip, fps: float = 50.0, fix_swaps: bool = False) -> Targets:
-    """Per-segment scaling of ``clip`` to the robot, resampled to ``fps`` (factors from median lengths).
-    ``fix_swaps``: repair left/right leg label swaps first (:func:`ntp_lite.motion.repair_lr_swaps`, video)."""
-    c = clip.full()
-    n_swaps = 0
-    if fix_swaps:
-        c = repair_lr_swaps(c)
-        n_swaps = int(c.meta.get("lr_swaps_repaired", 0))
-    c = resample(c, fps)
-    P = c.pos.astype(float)
-    V = c.valid
-    if c.n_frames < 3:
-        raise RetargetError(f"{clip.origin}: needs >= 3 frames at {fps} Hz, got {c.n_frames}")
-    need = ["l_hip", "r_hip", "l_ankle", "r_ankle"]
-    ok_leg = V[:, [KP[n] for n in need]].all(1)
-    if ok_leg.sum() < 3:
-        raise RetargetError(f"{clip.origin}: fewer than 3 frames with hips and ankles valid")
-    contact = c.contact if c.contact is not None else np.ones((c.n_frames, 2), bool)
-    leg = np.concatenate(
-        [
-            np.linalg.norm(P[:, KP[f"{s}_hip"]] - P[:, KP[f"{s}_ankle"]], axis=1)[ok_leg & contact[:, i]]
-            for i, s in enumerate("lr")
-        ]
-    )
-    if len(leg) < 3:
-        leg = np.linalg.norm(P[ok_leg, KP["l_hip"]] - P[ok_leg, KP["l_ankle"]], axis=1)
-    s_leg = _DIGIT_LEG / float(np.median(leg))
-    # fill short gaps so every frame has a heading (tracking weights stay 0 on invalid frames)
-    Pf = _fill(P, ok_leg)
-    hipmid = 0.5 * (Pf[:, KP["l_hip"]] + Pf[:, KP["r_hip"]])
-    left = Pf[:, KP["l_hip"]] - Pf[:, KP["r_hip"]]
-    yaw = np.unwrap(np.arctan2(-left[:, 0], left[:, 1]))
-    yaw = _smooth(yaw, 0.2 * fps)
-    lat = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw)], -1)  # left unit vector
-    w_hip = float(np.median(np.linalg.norm(left[ok_leg], axis=1))) * s_leg
-    d_hip = 0.5 * (_DIGIT_HIP_W - w_hip)
-    out = np.zeros((c.n_frames, len(TRACKED), 3))
-    valid = np.zeros((c.n_frames, len(TRACKED)), bool)
-    for i, (_, kp) in enumerate(TRACKED[:4]):
-        sgn = 1.0 if kp[0] == "l" else -1.0
-        out[:, i] = s_leg * P[:, KP[kp]] + sgn * d_hip * lat
-        valid[:, i] = V[:, KP[kp]]
-    # ground: stance ankle targets at the toe-pitch height
-    ank_z = np.concatenate([out[contact[:, 0] & valid[:, 2], 2, 2], out[contact[:, 1] & valid[:, 3], 3, 2]])
-    if len(ank_z) < 3:
-        ank_z = np.minimum(out[ok_leg, 2, 2], out[ok_leg, 3, 2])
-    dz = TOE_HEIGHT - float(np.median(ank_z))
-    out[:, :4, 2] += dz
-    for i in (
-        0,
-        1,
-    ):  # stance: the ankle target stays put at mid-stance, at the toe-pitch height
-        out[:, 2 + i] = _pin_stance(out[:, 2 + i], contact[:, i], ramp=max(1, int(round(0.06 * fps))))
-    hipmid_s = s_leg * hipmid + np.array([0, 0, dz])
-    # upper body: torso, upper arm, forearm factors
-    scales = {"s_leg": s_leg, "hip_width_shift_m": d_hip, "ground_shift_m": dz, "lr_swaps_repaired": n_swaps}
-    sh = [KP["l_shoulder"], KP["r_shoulder"]]
-    ok_sh = V[:, sh].all(1) & ok_leg
-    if ok_sh.sum() >= 3:
-        shmid = 0.5 * (P[:, sh[0]] + P[:, sh[1]])
-        s_torso = _DIGIT_TORSO / float(np.median(np.linalg.norm(shmid - hipmid, axis=1)[ok_sh]))
-        w_sh = float(np.median(np.linalg.norm(P[ok_sh, sh[0]] - P[ok_sh, sh[1]], axis=1))) * s_torso
-        d_sh = 0.5 * (_DIGIT_SHOULDER_W - w_sh)
-        scales.update(s_torso=s_torso, shoulder_width_shift_m=d_sh)
-        for side, sgn, (i_sh, i_el, i_wr) in (("l", 1.0, (4, 6, 8)), ("r", -1.0, (5, 7, 9))):
-            ps, pe, pw = P[:, KP[f"{side}_shoulder"]], P[:, KP[f"{side}_elbow"]], P[:, KP[f"{side}_wrist"]]
-            ok_e = V[:, KP[f"{side}_elbow"]] & V[:, KP[f"{side}_shoulder"]]
-            ok_w = ok_e & V[:, KP[f"{side}_wrist"]]
-            s_ua = (
-                _DIGIT_UPPER_ARM / float(np.median(np.linalg.norm(pe - ps, axis=1)[ok_e]))
-                if ok_e.sum() > 2
-                else 1
-            )
-            s_fa = (
-                _DIGIT_FOREARM / float(np.median(np.linalg.norm(pw - pe, axis=1)[ok_w]))
-                if ok_w.sum() > 2
-                else 1
-            )
-            scales[f"s_upper_arm_{side}"], scales[f"s_forearm_{side}"] = s_ua, s_fa
-            out[:, i_sh] = hipmid_s + s_torso * (ps - hipmid) + sgn * d_sh * lat
-            out[:, i_el] = out[:, i_sh] + s_ua * (pe - ps)
-            out[:, i_wr] = out[:, i_el] + s_fa * (pw - pe)
-            valid[:, i_sh] = ok_sh
-            valid[:, i_el] = ok_sh & ok_e
-            valid[:, i_wr] = ok_sh & ok_w
-    foot_yaw = np.zeros((c.n_frames, 2))
-    for i, s in enumerate("lr"):
-        d = _fill(P[:, KP[f"{s}_toe"]] - P[:, KP[f"{s}_heel"]], V[:, KP[f"{s}_toe"]] & V[:, KP[f"{s}_heel"]])
-        fy = np.arctan2(d[:, 1], d[:, 0])
-        foot_yaw[:, i] = yaw + np.angle(np.exp(1j * (fy - yaw)))
-        foot_yaw[:, i] = _smooth(foot_yaw[:, i], 1.0)
-    return Targets(
-        points=out,
-        point_valid=valid,
-        torso_yaw=yaw,
-        foot_yaw=foot_yaw,
-        contact=np.asarray(contact, bool),
-        scales={k: float(v) for k, v in scales.items()},
-    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -833,138 +659,3 @@ class Retargeter:
         P, R, _ = self.kinematics(Q, jac=False)
         z = P[:, 11:13, None, 2] + np.einsum("tfij,cj->tfci", R[:, 1:], _FOOT_CORNERS)[..., 2]
         return z.min(axis=2)
-
-
-def _skew_many(v):
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack(
-        [
-            np.stack([z, -v[..., 2], v[..., 1]], -1),
-            np.stack([v[..., 2], z, -v[..., 0]], -1),
-            np.stack([-v[..., 1], v[..., 0], z], -1),
-        ],
-        -2,
-    )
-
-
-def _log3_many(E, jac=True):
-    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3) and, with ``jac``, Pinocchio's Jlog3 (N, 3, 3)."""
-    tr = np.clip((np.trace(E, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
-    th = np.arccos(tr)
-    vee = 0.5 * np.stack([E[..., 2, 1] - E[..., 1, 2], E[..., 0, 2] - E[..., 2, 0], E[..., 1, 0] - E[..., 0, 1]], -1)
-    s = np.sin(th)
-    small = th < 1e-4
-    fac = np.where(small, 1.0 + th**2 / 6, th / np.where(small, 1.0, s))
-    w = fac[..., None] * vee
-    near_pi = th > np.pi - 1e-3
-    if near_pi.any():  # rare: fall back to Pinocchio's log3 there
-        import pinocchio as pin
-
-        for i in np.flatnonzero(near_pi):
-            w[i] = pin.log3(E[i])
-    if not jac:
-        return w, None
-    W = _skew_many(w)
-    th2 = np.where(small, 1.0, th**2)
-    c = np.where(small, 1.0 / 12.0, 1.0 / th2 - (1 + np.cos(th)) / (2 * np.where(small, 1.0, th * s)))
-    JL = np.eye(3) + 0.5 * W + c[..., None, None] * (W @ W)
-    return w, JL
-
-
-def robust_weights(err: np.ndarray, scale: float, kind: str = "huber") -> np.ndarray:
-    """IRLS weights psi(e) = rho'(e) / (2 e) of point errors ``err`` [m] for a Huber or Cauchy loss with
-    ``scale`` [m] (scale 0: ones, plain least squares)."""
-    if scale <= 0:
-        return np.ones_like(err)
-    if kind == "cauchy":
-        return 1.0 / (1.0 + (err / scale) ** 2)
-    return np.minimum(1.0, scale / np.maximum(err, 1e-12))
-
-
-def robust_rho(err: np.ndarray, scale: float, kind: str = "huber") -> np.ndarray:
-    """The robust loss rho(e) (= e^2 for small e) matching :func:`robust_weights`."""
-    if scale <= 0:
-        return err**2
-    if kind == "cauchy":
-        return scale**2 * np.log1p((err / scale) ** 2)
-    return np.where(err <= scale, err**2, 2 * scale * err - scale**2)
-
-
-def time_scale_clip(clip: MotionClip, max_speed: float) -> tuple[MotionClip, float]:
-    """Slow a clip down (scale its frame rate) so the scaled pelvis speed stays <= ``max_speed`` [m/s]
-    (0 = off, the paper's default: time is not rescaled). Returns (clip, factor <= 1 applied to time rate)."""
-    if max_speed <= 0:
-        return clip, 1.0
-    c = clip.full()
-    ok = c.valid[:, KP["pelvis"]]
-    if ok.sum() < 2:
-        return clip, 1.0
-    pel = c.pos[ok, KP["pelvis"], :2].astype(float)
-    t = np.flatnonzero(ok) / c.fps
-    speed = float(np.linalg.norm(pel[-1] - pel[0]) / max(t[-1] - t[0], 1e-9))
-    leg = np.linalg.norm(c.pos[ok, KP["l_hip"]] - c.pos[ok, KP["l_ankle"]], axis=1)
-    speed *= _DIGIT_LEG / float(np.median(leg))
-    if speed <= max_speed:
-        return clip, 1.0
-    f = max_speed / speed
-    return dataclasses.replace(clip, fps=clip.fps * f, meta=dict(clip.meta, time_scale=f)), f
-
-
-def _block_tridiag_solve(D: np.ndarray, O: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Solve H x = g for a symmetric positive-definite block-tridiagonal H by block Cholesky (LAPACK potrf /
-    trsm / trsv per block; about 3x faster here than ``scipy.linalg.solveh_banded`` on the same matrix, whose
-    band of half-width 2n - 1 is mostly zero).
-
-    D (T, n, n) diagonal blocks, O (T-1, n, n) upper off-diagonal blocks H[t, t+1], g (T, n). Returns (T, n)."""
-    from scipy.linalg import blas, lapack
-
-    T, n = D.shape[:2]
-    L = np.empty_like(D)
-    W = np.empty((max(T - 1, 0), n, n))
-    z = np.empty((T, n))
-    S = D[0]
-    for t in range(T):
-        c, info = lapack.dpotrf(S, lower=1, clean=1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"block {t} of the normal matrix is not positive definite")
-        L[t] = c
-        rhs = g[t] - W[t - 1].T @ z[t - 1] if t > 0 else g[t]
-        z[t] = blas.dtrsv(c, rhs, lower=1)
-        if t < T - 1:
-            W[t] = blas.dtrsm(1.0, c, O[t], lower=1)
-            S = D[t + 1] - W[t].T @ W[t]
-    x = np.empty((T, n))
-    for t in range(T - 1, -1, -1):
-        rhs = z[t] - W[t] @ x[t + 1] if t < T - 1 else z[t]
-        x[t] = blas.dtrsv(L[t], rhs, lower=1, trans=1)
-    return x
-
-
-def limit_blas_threads(n: int = 1) -> None:
-    """Set the OpenBLAS thread count of this process (the small dense products here are slowest when BLAS
-    threads fight over shared cores). A no-op where no OpenBLAS is loaded."""
-    import ctypes
-
-    import scipy.linalg  # noqa: F401 - load scipy's own OpenBLAS so it is limited too
-
-    try:
-        libs = {line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
-    except OSError:
-        return
-    for path in libs:
-        try:
-            h = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in (
-            "scipy_openblas_set_num_threads64_",
-            "scipy_openblas_set_num_threads",
-            "openblas_set_num_threads64_",
-            "openblas_set_num_threads",
-        ):
-            fn = getattr(h, name, None)
-            if fn is not None:
-                fn(int(n))
-
-

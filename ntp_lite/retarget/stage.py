@@ -14,7 +14,8 @@ from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset,
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import SOURCES, ClipRequest, MotionClip, MotionError, clip_for, get_source
 from ntp_lite.retarget.observe import observations
-from ntp_lite.retarget.solver import RetargetConfig, Retargeter, RetargetError, scale_targets
+from ntp_lite.retarget.solver import RetargetConfig, Retargeter
+from ntp_lite.retarget.targets import RetargetError, scale_targets
 
 
 # ---------------------------------------------------------------------------------------------------------------
