@@ -1,8 +1,68 @@
-"""Helpers for the notebooks only: showing videos and drawing diagrams. The library never imports this module."""
+"""Helpers for the notebooks only: the artifacts they pass along, videos and diagrams. The library never imports
+this module.
+
+**The story** (:func:`story_data`): notebook 02 writes teacher and model-based rollouts under
+``runs/<preset>/02_teacher/``, notebook 03 retargeted clips under ``runs/<preset>/03_retargeting/``, and notebooks 04
+and 05 tokenise and train on exactly those datasets. Each is the stage's own ``run(cfg, out, seed=…)`` with the
+configs of :func:`story_configs`; stages resume, so a later notebook finds the earlier one's data for free, and a
+notebook run alone builds what it needs.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 from ntp_lite.model import ModelConfig
+
+#: Size of the story's datasets per preset: (teacher episodes, model-based episodes, retargeted clips, clip [s])
+STORY_SIZES = {"tiny": (2, 1, 2, 2.0), "default": (24, 12, 8, 10.0), "paper": (24, 12, 8, 10.0)}
+
+
+def runs_root() -> Path:
+    """``runs/`` at the repository root when working inside a checkout (from its root or its ``notebooks/``),
+    else ``./runs``."""
+    here = Path.cwd().resolve()
+    for d in (here, *here.parents):
+        if (d / "notebooks").is_dir() and (d / "ntp_lite").is_dir():
+            return d / "runs"
+    return here / "runs"
+
+
+def story_dir(preset: str, notebook: str) -> Path:
+    """Where notebook ``notebook`` (e.g. ``"02_teacher"``) writes its artifacts: ``runs/<preset>/<notebook>``."""
+    return runs_root() / preset / notebook
+
+
+def story_configs(preset: str | None = None) -> dict:
+    """The configs of the story's datasets: ``teacher`` and ``model_based`` (``RolloutConfig``), ``retarget``
+    (``RetargetRunConfig``, synthetic gaits), sized by :data:`STORY_SIZES`."""
+    from ntp_lite.config import for_preset, preset_name
+    from ntp_lite.retarget import RetargetRunConfig
+    from ntp_lite.rollouts import RolloutConfig
+
+    preset = preset_name(preset)
+    n_teacher, n_model_based, clips, seconds = STORY_SIZES[preset]
+    return {"teacher": dataclasses.replace(RolloutConfig.for_source("teacher", preset), episodes=n_teacher),
+            "model_based": dataclasses.replace(RolloutConfig.for_source("model_based", preset),
+                                               episodes=n_model_based),
+            "retarget": dataclasses.replace(for_preset(RetargetRunConfig, preset), source="synthetic", clips=clips,
+                                            clip_seconds=seconds)}
+
+
+def story_data(preset: str | None = None, seed: int = 0, jobs: int = 1) -> dict[str, Path]:
+    """The story's datasets ``{"teacher", "model_based", "retarget"}`` -> folder, built where missing (notebooks
+    02 and 03 build them; 04 and 05 read them)."""
+    from ntp_lite import rollouts
+    from ntp_lite.config import preset_name
+    from ntp_lite.retarget import stage as retarget
+
+    preset = preset_name(preset)
+    cfgs = story_configs(preset)
+    out = {src: rollouts.run(cfgs[src], story_dir(preset, "02_teacher"), seed=seed, jobs=jobs, progress=False)
+           for src in ("teacher", "model_based")}
+    out["retarget"] = retarget.run(cfgs["retarget"], story_dir(preset, "03_retargeting"), seed=seed, jobs=jobs)
+    return {k: Path(v["dataset"]) for k, v in out.items()}
 
 
 def show_video(frames, fps: float = 50.0, **kwargs) -> None:
