@@ -23,6 +23,7 @@ STAGES: dict[str, tuple[str, str]] = {
     "retarget": ("ntp_lite.retarget", "retarget human motion to the robot into an obs-only dataset"),
     "train": ("ntp_lite.train", "train the causal transformer by masked next-token prediction"),
     "evaluate": ("ntp_lite.evaluate", "closed-loop tracking-error evaluation of a policy"),
+    "study": ("ntp_lite.studies", "the paper's studies (ablations, scaling, action-free data, seeds, correlation)"),
     "ship": ("ntp_lite.policy", "ship a trained checkpoint inside the package as the default student"),
     "reproduce": ("ntp_lite.reproduce", "run every built stage of a preset end to end"),
     "bench": ("ntp_lite.bench", "benchmarks, each printed as a ratio to a reference from the same run"),

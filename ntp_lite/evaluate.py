@@ -25,6 +25,7 @@ be copies. Falls are counted, never dropped.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -33,7 +34,7 @@ import mujoco
 import numpy as np
 import pandas as pd
 
-from ntp_lite.config import ConfigError, Presets, for_preset, param, stage_dir
+from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, param, stage_dir
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
@@ -529,10 +530,13 @@ def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, polic
         scenario: str = "protocol", **options) -> dict:
     """The ``evaluate`` stage: one scenario for one policy ("teacher", "pretrained" or a checkpoint), written under
     ``out/eval/<policy>-<scenario>-<hash of cfg, scenario, options, seed, policy weights>/``: ``episodes.csv`` (one
-    row per episode; gait numbers for ``gait``) and, for the protocol, ``errors.npz``. Returns the CLI's metrics."""
+    row per episode; gait numbers for ``gait``), ``metrics.json`` and, for the protocol, ``errors.npz``. Returns the
+    CLI's metrics; an evaluation already in its folder is returned as it is (``"reused": True``)."""
     factory, name, policy_id = policy_factory(policy)
-    res = evaluate(factory, cfg, seed=seed, jobs=jobs, scenario=scenario, **options)
     folder = stage_dir(out, "evaluate", f"{name}-{scenario}", cfg, scenario, options, seed, policy_id)
+    if (folder / "metrics.json").is_file():  # this exact evaluation is done: a rerun is free
+        return {**json.loads((folder / "metrics.json").read_text()), "reused": True}
+    res = evaluate(factory, cfg, seed=seed, jobs=jobs, scenario=scenario, **options)
     folder.mkdir(parents=True, exist_ok=True)
     metrics = {**res.summary(cfg.bootstrap, seed), "policy": str(policy), "scenario": scenario}
     if scenario == "protocol":
@@ -546,6 +550,8 @@ def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, polic
         metrics["cells"] = res.cells(cfg.bootstrap, seed).to_dict(orient="records")
     if gait is not None:
         metrics["gait"] = {k: (None if pd.isna(v) else float(v)) for k, v in gait.mean(numeric_only=True).items()}
+    plain = json.dumps(metrics, sort_keys=True, default=lambda v: v.item() if hasattr(v, "item") else str(v))
+    atomic_write_text(folder / "metrics.json", plain + "\n")
     return metrics
 
 
