@@ -16,8 +16,9 @@ Rows, as in the paper (§Experiments):
 * ``action_free``: complete (teacher) episodes only vs complete + observation-only (model-based, synthetic gait
   and DeepMimic retargeted, emulated video), on the protocol and on unseen (backward) commands;
 * ``seeds``: ``baseline`` at training seeds 0, 1, 2, so every difference can be read against seed noise;
-* ``correlation``: every row of the others, tracking error vs held-out prediction error, Pearson r with a
-  bootstrap 95 % CI over the models (paper: r = 0.87 over 14 models).
+* ``correlation``: every model of the others (rows that resolve to the same model count once), tracking error vs
+  held-out prediction error, Pearson r with a bootstrap 95 % CI over the models (paper: r = 0.87 over 14 models;
+  the action-only model has no state prediction, hence no prediction error, as in the paper).
 
 Not built: discretised (binned) tokens with a cross-entropy loss, which the paper names but does not try.
 """
@@ -83,6 +84,7 @@ PAPER_ABLATIONS = {"baseline": "concat 0.310 / 0.88 · joint 0.310 / 0.88 · sta
                    "non-aligned prediction": "0.338 / 1.05", "staged training": "0.311 / —",
                    "action-only loss": "0.335 / —"}
 TINY_WIDTHS = {"small": 16, "medium": 32, "large": 64}  # the tiny preset's stand-ins for the paper's sizes
+TINY_TEACHER_EPISODES = 4  # the tiny preset's teacher episodes at data scale 1 (its rollouts have 2)
 
 
 def rows(study: str) -> list[Row]:
@@ -113,7 +115,9 @@ def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list
     for src in row.sources:
         if src in ("teacher", "model_based"):
             cfg = rollouts.RolloutConfig.for_source(src, preset)
-            n = max(2, int(round(cfg.episodes * (row.data_scale if src == "teacher" else 1.0))))
+            base = TINY_TEACHER_EPISODES if preset == "tiny" and src == "teacher" else cfg.episodes
+            # at least 2 teacher episodes: training holds whole episodes out for its prediction error
+            n = max(2, int(round(base * (row.data_scale if src == "teacher" else 1.0))))
             paths.append(rollouts.run(dataclasses.replace(cfg, episodes=n), out, seed=seed, jobs=jobs,
                                       progress=False)["dataset"])
         elif src in ("synthetic", "deepmimic", "video"):
@@ -187,6 +191,9 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     t0 = time.perf_counter()
     todo = rows(study)[:limit]
     results = [run_row(row, preset, seed, out, jobs) for row in todo]
+    if study == "correlation":  # rows that resolve to the same model (e.g. "model medium" = baseline) count once
+        seen: set[str] = set()
+        results = [r for r in results if not (r["checkpoint"] in seen or seen.add(r["checkpoint"]))]
     summary = {"study": study, "preset": preset, "seed": seed, "rows": results,
                "complete": len(todo) == len(rows(study)), "wall_s": round(time.perf_counter() - t0, 2)}
     if study == "correlation":
