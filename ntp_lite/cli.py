@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 
 from ntp_lite.config import NtpLiteError
@@ -50,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     metrics = load_stage(args.stage).run_cli(args)
-    print(json.dumps(metrics, sort_keys=True, default=str))
+    if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 prints: two ranks' lines could interleave
+        print(json.dumps(metrics, sort_keys=True, default=str))
     return 0
 
 
