@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ntp_lite.config import ConfigError, atomic_write_text, for_preset, preset_name
+from ntp_lite.motion import SOURCES as MOTION_SOURCES
 
 DATA_SOURCES = ("teacher", "model_based", "synthetic", "deepmimic", "video")  # complete first, then obs-only
 
@@ -53,7 +54,6 @@ class Row:
 
 
 BASELINE = Row("baseline")
-ALL_DATA = DATA_SOURCES
 
 
 def _rows() -> dict[str, list[Row]]:
@@ -69,7 +69,7 @@ def _rows() -> dict[str, list[Row]]:
                     *(r(BASELINE, name=f"context {k}", model={"context": k}) for k in (16, 32, 48)),
                     *(r(BASELINE, name=f"model {s}", model={"size": s}) for s in ("small", "medium", "large"))],
         "action_free": [r(BASELINE, name="complete only", scenarios=("protocol", "command")),
-                        r(BASELINE, name="complete + observation-only", sources=ALL_DATA,
+                        r(BASELINE, name="complete + observation-only", sources=DATA_SOURCES,
                           scenarios=("protocol", "command"))],
         "seeds": [r(BASELINE, name=f"baseline, seed {s}", seed=s) for s in (0, 1, 2)],
     }
@@ -120,11 +120,12 @@ def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list
             n = max(2, int(round(base * (row.data_scale if src == "teacher" else 1.0))))
             paths.append(rollouts.run(dataclasses.replace(cfg, episodes=n), out, seed=seed, jobs=jobs,
                                       progress=False)["dataset"])
-        elif src in ("synthetic", "deepmimic", "video"):
+        elif src in MOTION_SOURCES:  # any registered motion source, retargeted
             cfg = dataclasses.replace(for_preset(retarget.RetargetRunConfig, preset), source=src)
             paths.append(retarget.run(cfg, out, seed=seed, jobs=jobs)["dataset"])
         else:
-            raise ConfigError(f"Row.sources: unknown source {src!r}; expected some of {DATA_SOURCES}")
+            raise ConfigError(f"Row.sources: unknown source {src!r}; expected 'teacher', 'model_based' or one of "
+                              f"{tuple(MOTION_SOURCES)}")
     return paths
 
 
