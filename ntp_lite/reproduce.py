@@ -20,6 +20,14 @@ from ntp_lite.config import atomic_write_text, for_preset, preset_name
 
 SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  # beyond the protocol
 DATA = ("teacher_rollouts", "model_based_rollouts", "retarget_synthetic", "retarget_deepmimic", "retarget_video")
+# The two students (results key suffix -> datasets, TrainConfig overrides on the preset's):
+# * "" — the student: the kit's walking recipe, the one shipped as ``StudentPolicy.pretrained()``. Teacher data
+#   only, and Gaussian noise (std 0.3, normalised) on the previous-action inputs while training. DEPARTURE from the
+#   paper, labelled: the input noise is a kit regulariser (README, "Student": 1 / 245 protocol falls against 7 / 245
+#   without it), and the paper also trains on the action-free data;
+# * "_faithful" — the paper's recipe: every dataset, no input noise. Trained and evaluated beside it so every run
+#   measures the departure against the faithful recipe.
+STUDENTS = {"": (("teacher_rollouts",), {"action_input_noise": 0.3}), "_faithful": (DATA, {})}
 
 
 def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict], dict]]]:
@@ -39,20 +47,23 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
     def retarget_run(src):
         return lambda r: retarget.run(dataclasses.replace(rcfg, source=src), out, seed=seed)
 
-    def evaluation(who, scenario="protocol"):
+    def training(data, overrides):
+        return lambda r: train.run(for_preset(train.TrainConfig, preset).replace(**overrides), out, seed=seed,
+                                   data=[r[k]["dataset"] for k in data])
+
+    def evaluation(who, scenario="protocol"):  # who: "teacher" or a STUDENTS suffix
         return lambda r: evaluate.run(ecfg, out, seed=seed, jobs=2, scenario=scenario,
-                                      policy="teacher" if who == "teacher" else r["train"]["checkpoint"])
+                                      policy="teacher" if who == "teacher" else r["train" + who]["checkpoint"])
 
     return [
         ("robot", lambda r: robot.run(robot.RobotConfig.default(), out, seed=seed)),
         ("teacher_rollouts", rollout("teacher")),
         ("model_based_rollouts", rollout("model_based")),
         *((f"retarget_{src}", retarget_run(src)) for src in ("synthetic", "deepmimic", "video")),
-        ("train", lambda r: train.run(for_preset(train.TrainConfig, preset), out, seed=seed,
-                                      data=[r[k]["dataset"] for k in DATA])),
+        *((f"train{who}", training(*recipe)) for who, recipe in STUDENTS.items()),
         ("evaluate_teacher", evaluation("teacher")),
-        ("evaluate_student", evaluation("student")),
-        *((f"scenario_{sc}_{who}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "student")),
+        *((f"evaluate_student{who}", evaluation(who)) for who in STUDENTS),
+        *((f"scenario_{sc}_{who or 'student'}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "")),
     ]
 
 
@@ -80,11 +91,16 @@ _ROWS = [
     ("retarget_synthetic", "mean_keypoint_error_cm_kept", "synthetic retarget: keypoint error [cm]", "—"),
     ("retarget_deepmimic", "mean_keypoint_error_cm_kept", "DeepMimic retarget: keypoint error [cm]", "—"),
     ("retarget_video", "kept_fraction", "video stream: fraction kept by the cost filter", "low-cost subset"),
-    ("train", "val_prediction_error", "prediction error on held-out teacher episodes", "—"),
+    ("train", "val_prediction_error", "student: prediction error on held-out teacher episodes", "—"),
+    ("train_faithful", "val_prediction_error", "faithful student: prediction error on held-out teacher episodes", "—"),
     ("evaluate_teacher", "tracking_error_mean", "teacher tracking error [m]", "RL teacher: worse than student"),
     ("evaluate_teacher", "fall_rate", "teacher fall rate (protocol)", "—"),
-    ("evaluate_student", "tracking_error_mean", "student tracking error [m]", "0.299 (align, concat)"),
+    ("evaluate_student", "tracking_error_mean", "student tracking error [m] (kit recipe: teacher data, "
+     "input-action noise 0.3 — a departure)", "0.299 (align, concat)"),
     ("evaluate_student", "fall_rate", "student fall rate (protocol)", "—"),
+    ("evaluate_student_faithful", "tracking_error_mean", "faithful student tracking error [m] (paper's recipe: "
+     "all data, no input noise)", "0.299 (align, concat)"),
+    ("evaluate_student_faithful", "fall_rate", "faithful student fall rate (protocol)", "—"),
 ]
 
 

@@ -124,18 +124,22 @@ class RolloutConfig(Validated):
             # no action noise: the model-based variant withholds its actions, noise would only blur its states
             return dataclasses.replace(base, source=source, commands=cmds, randomize=True,
                                        episodes=max(1, base.episodes // 2), action_noise_levels=(0.0,),
-                                       perturbed_start_fraction=0.0, push_probability=0.0)
+                                       perturbed_start_fraction=0.0, push_probability=0.0,
+                                       teacher=TeacherConfig())  # the controller the variant was validated with
         if source not in SOURCES:
             raise ConfigError(f"RolloutConfig.source: unknown source {source!r}; expected one of {SOURCES}")
         return dataclasses.replace(base, source=source)
 
     # the recovery-data mix of the default and paper presets: per episode one noise level (a quarter of the
     # episodes clean) and one start (from rest, or after 1 s of stepping in place); see data_cards/teacher_rollouts.md.
+    # The data's teacher adapts its step time from the first step (hurry_after_steps = 0): it survives more of the
+    # noise (σ 0.05: 32 / 60 falls against 40 / 60) and the episodes it falls in are dropped; the reference teacher
+    # of the evaluations keeps the 4-step delay, which never fell from rest (README, "The teacher's basin").
     # Perturbed-pose starts and pushes are opt-in (perturbed_start_fraction, push_probability): adding a quarter of
     # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (README, "Student")
     NOISE_MIX = (0.0, 0.01, 0.02, 0.03)
     WARMUP_MIX = (0.0, 1.0)
-    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX)
+    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX, teacher=TeacherConfig(hurry_after_steps=0))
 
     @classmethod
     def default(cls) -> RolloutConfig:

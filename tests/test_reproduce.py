@@ -3,6 +3,7 @@
 import json
 
 from ntp_lite import reproduce
+from ntp_lite.checkpoint import load_checkpoint
 
 
 def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
@@ -13,7 +14,11 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
     assert results["robot"]["nu"] == 20
     assert results["teacher_rollouts"]["falls"] == 0
     assert results["train"]["steps"] > 0 and results["train"]["val_prediction_error"] > 0
-    for key in ("evaluate_teacher", "evaluate_student"):
+    # the student (kit recipe: teacher data, input-action noise) beside the faithful one (all data, no noise)
+    kit, faithful = (load_checkpoint(results[k]["checkpoint"])[2] for k in ("train", "train_faithful"))
+    assert kit["train_config"]["action_input_noise"] == 0.3 and faithful["train_config"]["action_input_noise"] == 0
+    assert len(kit["data"]) == 1 < len(faithful["data"]) == len(reproduce.DATA)
+    for key in ("evaluate_teacher", "evaluate_student", "evaluate_student_faithful"):
         lo, hi = results[key]["tracking_error_ci95"]
         assert lo <= results[key]["tracking_error_mean"] <= hi
     md = (tmp_path / "run" / "results.md").read_text()

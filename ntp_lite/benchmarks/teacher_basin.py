@@ -1,8 +1,9 @@
 """How much joint-level error the teacher survives: falls under OU noise on its targets, per teacher setting.
 
 Each episode is an ordinary teacher rollout of the default preset (``ntp_lite.rollouts.run_episode``, random
-command, 10 s) with one noise level σ on every executed target and one warm-up, so the numbers are the ones
-``python -m ntp_lite rollout --action-noise σ --warmup W`` would report, for any ``TeacherConfig`` override.
+command, 10 s) with one noise level σ on every executed target and one warm-up, for ``TeacherConfig()`` with any
+override: ``--set hurry_after_steps=0`` gives the default preset's data teacher, i.e. the numbers
+``python -m ntp_lite rollout --action-noise σ --warmup W`` reports.
 Used for the README's table "The teacher's basin" (each row is one invocation of this script).
 
     .venv/bin/python -m ntp_lite.benchmarks.teacher_basin --sigma 0.03 --episodes 60 [--warmup 1.0] \\
@@ -20,6 +21,7 @@ import numpy as np
 
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
+from ntp_lite.teacher import TeacherConfig
 
 
 def _episode(args):
@@ -34,7 +36,7 @@ def _episode(args):
 
 def basin(sigma: float, episodes: int, warmup: float = 1.0, seed: int = 0, jobs: int = 2, **teacher) -> dict:
     base = RolloutConfig.default()
-    cfg = dataclasses.replace(base, teacher=dataclasses.replace(base.teacher, **teacher), warmup=warmup,
+    cfg = dataclasses.replace(base, teacher=TeacherConfig(**teacher), warmup=warmup,
                               warmup_levels=(), action_noise_levels=(sigma,))
     with Pool(jobs) as pool:
         rows = pool.map(_episode, [(cfg, seed + i) for i in range(episodes)])
