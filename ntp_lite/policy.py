@@ -39,6 +39,7 @@ import torch
 
 from ntp_lite.checkpoint import FORMAT as CHECKPOINT_FORMAT
 from ntp_lite.checkpoint import CheckpointError, load_checkpoint
+from ntp_lite.config import ConfigError
 from ntp_lite.model import KVCache, ModelConfig, ModelError, NTPTransformer
 from ntp_lite.tokens import Normalizer
 
@@ -248,11 +249,12 @@ def pretrained_path() -> Path:
     return PRETRAINED_WEIGHTS
 
 
-def ship(checkpoint: str | Path, evaluation: str | Path | None = None) -> dict:
+def ship(checkpoint: str | Path, evaluation: str | Path | dict | None = None) -> dict:
     """Copy a trained ``model.safetensors`` into the package as the default student, with a JSON record of the
-    recipe (model and training config, data) and, from ``evaluation`` (the last JSON line of
-    ``python -m ntp_lite evaluate``), its measured protocol numbers. Refuses a file that does not load or is over
-    10 MB; nothing already shipped is touched until the new files are complete."""
+    recipe (model and training config, data) and its measured protocol numbers from ``evaluation``: a file holding
+    the last JSON line of ``python -m ntp_lite evaluate`` (or an evaluation's ``metrics.json``), or that dict.
+    Refuses a file that does not load or is over 10 MB; nothing already shipped is touched until the new files are
+    complete."""
     from ntp_lite.config import atomic_write_bytes, atomic_write_text
 
     src = Path(checkpoint)
@@ -262,11 +264,14 @@ def ship(checkpoint: str | Path, evaluation: str | Path | None = None) -> dict:
     blob = src.read_bytes()
     if len(blob) > SHIP_LIMIT_BYTES:
         raise CheckpointError(f"{src}: {len(blob) / 2**20:.1f} MB; the shipped student must stay under 10 MB")
-    measured = None
-    if evaluation is not None:
+    measured = evaluation if isinstance(evaluation, dict) else None
+    if evaluation is not None and measured is None:
         try:
-            lines = Path(evaluation).read_text().strip().splitlines()
-            measured = json.loads(lines[-1])
+            text = Path(evaluation).read_text()
+            try:
+                measured = json.loads(text)  # a metrics.json
+            except json.JSONDecodeError:
+                measured = json.loads(text.strip().splitlines()[-1])  # the CLI's output: its last line
         except (OSError, IndexError, json.JSONDecodeError) as e:
             raise CheckpointError(f"{evaluation}: not the JSON output of `ntp_lite evaluate` ({e})") from None
         for key in ("tracking_error_mean", "tracking_error_ci95", "falls", "episodes"):
@@ -286,10 +291,29 @@ def ship(checkpoint: str | Path, evaluation: str | Path | None = None) -> dict:
 
 
 def add_cli_arguments(parser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="model.safetensors (or its train-* folder) to ship")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", help="model.safetensors (or its train-* folder) to ship")
+    which.add_argument("--results", help="a `reproduce` run's results.json: ship its student (`train`) with its "
+                                         "protocol evaluation (`evaluate_student`)")
     parser.add_argument("--evaluation", default=None,
-                        help="file holding the JSON line of `ntp_lite evaluate --policy CKPT` for the record")
+                        help="with --checkpoint: file holding the JSON line of `ntp_lite evaluate --policy CKPT`")
+
+
+def ship_results(results: str | Path) -> dict:
+    """:func:`ship` the student of a ``reproduce`` run, from its ``results.json``, with its protocol numbers."""
+    try:
+        r = json.loads(Path(results).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{results}: not a readable `reproduce` results.json ({e})") from None
+    for key, field in (("train", "checkpoint"), ("evaluate_student", "tracking_error_mean")):
+        if field not in r.get(key, {}):
+            raise CheckpointError(f"{results}: field {key}.{field} is missing (has the run reached that stage?)")
+    return ship(r["train"]["checkpoint"], r["evaluate_student"])
 
 
 def run_cli(args) -> dict:
+    if args.results:
+        if args.evaluation:
+            raise ConfigError("--evaluation: only with --checkpoint (--results carries its own evaluation)")
+        return ship_results(args.results)
     return ship(args.checkpoint, args.evaluation)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -163,6 +165,34 @@ def test_ship_then_pretrained_loads_the_same_policy(tmp_path, normalizer, shippe
     direct.reset(1)
     for obs in _obs_stream(5, 1):
         np.testing.assert_array_equal(shipped.act(obs), direct.act(obs))
+
+
+def test_ship_a_reproduce_run_from_its_results(tmp_path, normalizer, shipped_here):
+    import json
+
+    model, cfg = _model(), TrainConfig.tiny()
+    ckpt = save_checkpoint(tmp_path, model, torch.optim.AdamW(model.parameters()), normalizer, cfg, 3,
+                           config_hash(cfg))
+    measured = {"tracking_error_mean": 0.4, "tracking_error_ci95": [0.3, 0.5], "falls": 1, "episodes": 4}
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"train": {"checkpoint": str(ckpt)}, "train_faithful": {"checkpoint": "x"},
+                                   "evaluate_student": measured}))
+    out = shipped_here.ship_results(results)
+    assert out["measured"] == measured and shipped_here.PRETRAINED_WEIGHTS.read_bytes() == Path(ckpt).read_bytes()
+    before = shipped_here.PRETRAINED_WEIGHTS.read_bytes()
+    results.write_text(json.dumps({"train": {"checkpoint": str(ckpt)}}))  # stopped before its evaluation
+    with pytest.raises(CheckpointError, match="results.json: field evaluate_student.tracking_error_mean"):
+        shipped_here.ship_results(results)
+    results.write_text("{not json")
+    with pytest.raises(CheckpointError, match="results.json: not a readable"):
+        shipped_here.ship_results(results)
+    assert shipped_here.PRETRAINED_WEIGHTS.read_bytes() == before
+    from argparse import Namespace
+
+    from ntp_lite.config import ConfigError
+
+    with pytest.raises(ConfigError, match="--evaluation: only with --checkpoint"):
+        shipped_here.run_cli(Namespace(results=str(results), checkpoint=None, evaluation="e.json"))
 
 
 def test_pretrained_missing_or_corrupt_is_a_clear_error(tmp_path, normalizer, shipped_here):
