@@ -24,7 +24,8 @@ DATA = ("teacher_rollouts", "model_based_rollouts", "retarget_synthetic", "retar
 # * "" — the student: the kit's walking recipe, the one shipped as ``StudentPolicy.pretrained()``. Teacher data
 #   only, and Gaussian noise (std 0.3, normalised) on the previous-action inputs while training. DEPARTURE from the
 #   paper, labelled: the input noise is a kit regulariser (README, "Student": 1 / 245 protocol falls against 7 / 245
-#   without it), and the paper also trains on the action-free data;
+#   without it at training seed 0, 41 / 245 against 55 / 245 at seed 1), and the paper also trains on the
+#   action-free data;
 # * "_faithful" — the paper's recipe: every dataset, no input noise. Trained and evaluated beside it so every run
 #   measures the departure against the faithful recipe.
 STUDENTS = {"": (("teacher_rollouts",), {"action_input_noise": 0.3}), "_faithful": (DATA, {})}
@@ -60,9 +61,9 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
         ("teacher_rollouts", rollout("teacher")),
         ("model_based_rollouts", rollout("model_based")),
         *((f"retarget_{src}", retarget_run(src)) for src in ("synthetic", "deepmimic", "video")),
-        *((f"train{who}", training(*recipe)) for who, recipe in STUDENTS.items()),
         ("evaluate_teacher", evaluation("teacher")),
-        *((f"evaluate_student{who}", evaluation(who)) for who in STUDENTS),
+        *(stage for who, recipe in STUDENTS.items()  # each student's protocol numbers as soon as it is trained
+          for stage in ((f"train{who}", training(*recipe)), (f"evaluate_student{who}", evaluation(who)))),
         *((f"scenario_{sc}_{who or 'student'}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "")),
     ]
 
