@@ -244,8 +244,8 @@ def pretrained_path() -> Path:
     """Path of the shipped default student's weights; a clear error when they are missing."""
     if not PRETRAINED_WEIGHTS.is_file():
         raise CheckpointError(f"{PRETRAINED_WEIGHTS}: the shipped default student is missing; regenerate it with "
-                              "the `regenerate` command in data_cards/model_card.md (train, then "
-                              "`python -m ntp_lite ship --checkpoint CKPT`)")
+                              "the `regenerate` command in data_cards/model_card.md (`make reproduce`, then "
+                              "`python -m ntp_lite ship --results runs/default/results.json`)")
     return PRETRAINED_WEIGHTS
 
 
