@@ -211,7 +211,11 @@ def data_summary(datasets) -> list[dict]:
 
 
 def _data_id(datasets) -> list:
-    return [{"root": str(Path(ds.root).resolve()), "episodes": len(ds), "frames": ds.num_frames} for ds in datasets]
+    """What identifies the training data in a run's hash: each dataset's generating config hash, a hash of its
+    statistics (a content fingerprint) and its size — never its folder, so the same data copied or regenerated
+    elsewhere gives the same run hash and the same run folder name."""
+    return [{"config_hash": ds.info["ntp"]["config_hash"], "stats": config_hash(ds.stats), "episodes": len(ds),
+             "frames": ds.num_frames} for ds in datasets]
 
 
 # --- checkpoints ----------------------------------------------------------------------------------------------

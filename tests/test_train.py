@@ -90,6 +90,21 @@ def test_same_seed_same_bytes_other_seed_other_weights(tmp_path, data):
     assert again.reused and again.checkpoint == a.checkpoint
 
 
+def test_run_folder_depends_on_the_data_not_on_where_it_lies(tmp_path, data):
+    import shutil
+
+    from ntp_lite.train import run
+
+    cfg = TrainConfig.tiny().replace(steps=2, eval_interval=2, ckpt_interval=2, log_interval=2, warmup_steps=0)
+    copy = shutil.copytree(data, tmp_path / "elsewhere" / "renamed")
+    eps = toy_gait_episodes(6, 60, seed=3) + toy_gait_episodes(3, 60, seed=4, with_actions=False)
+    other = write_dataset(tmp_path / "other", eps, config={"generator": "toy_gait_episodes"})
+    a, b, c = (Path(run(cfg, tmp_path / "out", data=[d], progress=False)["checkpoint"]).parent for d in (data, copy, other))
+    assert a == b  # same data in another folder: the same run, reused
+    assert open_dataset(other).num_frames == open_dataset(data).num_frames
+    assert a != c  # same generating config and size, other content: another run
+
+
 def test_action_input_noise_changes_training_reproducibly_and_is_recorded(tmp_path, data):
     cfg = TrainConfig.tiny().replace(steps=12, action_input_noise=0.5)
     a = train(cfg, [data], tmp_path / "a", progress=False)
