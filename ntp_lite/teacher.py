@@ -13,7 +13,8 @@ the steps. Per 50 Hz tick:
    heading integration with the measured step duration;
 5. per-leg damped-least-squares IK from a torso target (the stance hip becomes the torso attitude and height
    controller), with the tarsus column folded into the knee (tarsus = c0 - knee);
-6. feed-forward torques folded into the targets as q* = q_IK + τ/kp; counter-swinging arms.
+6. feed-forward torques folded into the targets as q* = q_IK + τ/kp (incl. the opt-in ankle strategy: the stance
+   toes move the centre of pressure while the foothold is clipped, ``ankle_gain``); counter-swinging arms.
 
 Steps 1 and 4's feedback terms are what let the teacher survive joint-level errors (noise on its targets): with
 both off it falls in 42 / 60 episodes at OU σ 0.03 rad and 60 / 60 at σ 0.05; with both on in 13 / 60 and
@@ -75,6 +76,12 @@ class TeacherConfig(Presets):
     step_hurry: float = param(0.6, ge=0, le=3)
     # not in the first steps from rest: their footholds clip while the gait starts
     hurry_after_steps: int = param(4, ge=0, integer=True)
+    # ankle strategy (opt-in, 0 = off): while the planned foothold is clipped, the stance ankle moves the centre of
+    # pressure towards where the foot should have gone, by ankle_gain × (wanted − clipped foothold) and at most
+    # ankle_cop_limit (sagittal, lateral; the sole is 0.235 × 0.08 m). README, "The teacher's basin": σ 0.05 falls
+    # 32 / 60 → 20 / 60 at gain 3 (data teacher); lateral only 25 / 60, sagittal only 33 / 60
+    ankle_gain: float = param(0.0, ge=0, le=20)
+    ankle_cop_limit: tuple[float, float] = param((0.06, 0.025), ge=0, le=0.1, length=2, unit="m")
 
     def _cross_checks(self):
         if self.alip_height >= self.torso_height + 0.05:
@@ -193,8 +200,11 @@ class Teacher:
         excess = max(uy_side - hi, lo - uy_side, abs(ux) - cfg.max_step_x, 0.0)
         hurry = cfg.step_hurry if excess > 0 and self.steps_taken >= cfg.hurry_after_steps else 0.0
         self.phase = s + 0.02 / T * (1.0 + hurry)  # the clock for the next tick
+        wanted = np.array([ux, uy])
         ux = float(np.clip(ux, -cfg.max_step_x, cfg.max_step_x))
         uy = -sigma * float(np.clip(abs(uy), lo, hi)) if np.sign(uy) == -sigma else -sigma * lo
+        cop_limit = np.array(cfg.ankle_cop_limit)
+        cop = np.clip(cfg.ankle_gain * (wanted - (ux, uy)), -cop_limit, cop_limit)  # heading frame, from the sole
 
         # --- 3.6 swing trajectory ----------------------------------------------------------------------------------
         if self.d0 is None:
@@ -227,6 +237,11 @@ class Teacher:
         if s < cfg.knee_ff_ramp:
             tau[sw_off + 3] += (1.0 - alpha) * knee_g[swing]
         tau[st_off + 0] += -sigma * cfg.hip_roll_support * alpha
+        if np.any(cop):  # 3.10b ankle strategy: the moment on the sole that puts the ground reaction at the CoP
+            moment = Rh @ np.array([-cop[1], cop[0], 0.0]) * self.mass * G  # (−Δy, Δx)·M·g, heading → world
+            toes = [self.jid[ACTUATED_JOINTS[st_off + j]] for j in (4, 5)]  # stance toe_pitch, toe_roll
+            axes = np.stack([data.xaxis[j] for j in toes], axis=1)[:2]
+            tau[st_off + 4:st_off + 6] += np.linalg.lstsq(axes, moment[:2], rcond=None)[0]
         w_torso = data.xmat[self.idx.torso].reshape(3, 3) @ data.qvel[3:6]
         for j in (0, 2):  # stance hip_roll, hip_pitch
             name = ACTUATED_JOINTS[st_off + j]

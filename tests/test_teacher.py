@@ -284,3 +284,31 @@ def test_step_hurry_shortens_a_step_whose_foothold_is_clipped(env):
 
     from_start = dataclasses.replace(TeacherConfig(), hurry_after_steps=0)
     assert switches(from_start) > switches(dataclasses.replace(from_start, step_hurry=0.0))
+
+
+def test_ankle_strategy_moves_the_centre_of_pressure_towards_a_clipped_foothold(env):
+    """A leftward command beyond the step range clips every lateral foothold towards +y: with the opt-in ankle
+    strategy the stance sole's centre of pressure sits further to the left of the sole's middle than without."""
+    def cop_offset(cfg):
+        env.reset(seed=0)
+        teacher = Teacher(env.model, cfg)
+        teacher.reset(env.data)
+        d, force, offsets = env.data, np.zeros(6), []
+        for k in range(60):
+            targets, info = teacher.act(env.data, (0.0, 0.6, 0.0))
+            env.step(targets)
+            g = teacher.idx.foot_geoms[info["stance"]]
+            fz, p = 0.0, np.zeros(3)
+            for i in range(d.ncon):
+                if g in (d.contact[i].geom1, d.contact[i].geom2):
+                    mujoco.mj_contactForce(env.model, d, i, force)
+                    fz, p = fz + force[0], p + force[0] * d.contact[i].pos
+            if k >= 20 and fz > 50.0:
+                mid = d.site_xpos[teacher.idx.foot_sites[info["stance"]]]
+                yaw = float(np.arctan2(d.xmat[teacher.idx.torso][3], d.xmat[teacher.idx.torso][0]))
+                offsets.append(-np.sin(yaw) * (p[0] / fz - mid[0]) + np.cos(yaw) * (p[1] / fz - mid[1]))
+        return float(np.mean(offsets))
+
+    off = cop_offset(dataclasses.replace(TeacherConfig(), hurry_after_steps=0))
+    on = cop_offset(dataclasses.replace(TeacherConfig(), hurry_after_steps=0, ankle_gain=3.0))
+    assert on > off + 0.005, (on, off)

@@ -99,7 +99,8 @@ def test_run_folder_depends_on_the_data_not_on_where_it_lies(tmp_path, data):
     copy = shutil.copytree(data, tmp_path / "elsewhere" / "renamed")
     eps = toy_gait_episodes(6, 60, seed=3) + toy_gait_episodes(3, 60, seed=4, with_actions=False)
     other = write_dataset(tmp_path / "other", eps, config={"generator": "toy_gait_episodes"})
-    a, b, c = (Path(run(cfg, tmp_path / "out", data=[d], progress=False)["checkpoint"]).parent for d in (data, copy, other))
+    a, b, c = (Path(run(cfg, tmp_path / "out", data=[d], progress=False)["checkpoint"]).parent
+               for d in (data, copy, other))
     assert a == b  # same data in another folder: the same run, reused
     assert open_dataset(other).num_frames == open_dataset(data).num_frames
     assert a != c  # same generating config and size, other content: another run
