@@ -79,7 +79,7 @@ class TeacherConfig(Presets):
     # ankle strategy (opt-in, 0 = off): while the planned foothold is clipped, the stance ankle moves the centre of
     # pressure towards where the foot should have gone, by ankle_gain × (wanted − clipped foothold) and at most
     # ankle_cop_limit (sagittal, lateral; the sole is 0.235 × 0.08 m). README, "The teacher's basin": σ 0.05 falls
-    # 32 / 60 → 20 / 60 at gain 3 (data teacher); lateral only 25 / 60, sagittal only 33 / 60
+    # 114 / 200 → 79 / 200 at gain 3 (data teacher); off in every preset (its data trained a worse student, row e13)
     ankle_gain: float = param(0.0, ge=0, le=20)
     ankle_cop_limit: tuple[float, float] = param((0.06, 0.025), ge=0, le=0.1, length=2, unit="m")
 
