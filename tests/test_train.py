@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -25,6 +26,7 @@ from ntp_lite.train import (
     TrainError,
     check_data_fits,
     learning_rate,
+    run,
     save_checkpoint,
     split_episodes,
     stage_bounds,
@@ -91,10 +93,6 @@ def test_same_seed_same_bytes_other_seed_other_weights(tmp_path, data):
 
 
 def test_run_folder_depends_on_the_data_not_on_where_it_lies(tmp_path, data):
-    import shutil
-
-    from ntp_lite.train import run
-
     cfg = TrainConfig.tiny().replace(steps=2, eval_interval=2, ckpt_interval=2, log_interval=2, warmup_steps=0)
     copy = shutil.copytree(data, tmp_path / "elsewhere" / "renamed")
     eps = toy_gait_episodes(6, 60, seed=3) + toy_gait_episodes(3, 60, seed=4, with_actions=False)
