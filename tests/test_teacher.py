@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ntp_lite.config import ConfigError
+from ntp_lite.geometry import yaw_of
 from ntp_lite.robot import ACTUATED_JOINTS, SERVO_GAINS, TARSUS_C0
 from ntp_lite.sim import DigitEnv, EnvConfig
 from ntp_lite.teacher import Teacher, TeacherConfig
@@ -305,7 +306,7 @@ def test_ankle_strategy_moves_the_centre_of_pressure_towards_a_clipped_foothold(
                     fz, p = fz + force[0], p + force[0] * d.contact[i].pos
             if k >= 20 and fz > 50.0:
                 mid = d.site_xpos[teacher.idx.foot_sites[info["stance"]]]
-                yaw = float(np.arctan2(d.xmat[teacher.idx.torso][3], d.xmat[teacher.idx.torso][0]))
+                yaw = float(yaw_of(d.qpos[3:7]))  # the teacher's heading frame
                 offsets.append(-np.sin(yaw) * (p[0] / fz - mid[0]) + np.cos(yaw) * (p[1] / fz - mid[1]))
         return float(np.mean(offsets))
 
