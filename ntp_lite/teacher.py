@@ -7,8 +7,8 @@ the steps. Per 50 Hz tick:
    clock runs faster while the planned foothold is clipped (step-time adaptation, ``step_hurry``);
 2. privileged state: CoM c, CoM velocity ċ, stance sole point p_st, angular momentum about the stance point
    L = L_com + M·(c - p_st) × ċ, all in the measured heading frame;
-3. ALIP prediction to the end of the step and the foothold u that gives the desired end-of-next-step momentum
-  , with a velocity integrator on v_x;
+3. ALIP prediction to the end of the step and the foothold u that gives the desired end-of-next-step momentum,
+   with a velocity integrator on v_x (rate-limited per step: ``integrator_step_limit``);
 4. a cosine swing trajectory to u with task-space feedback on the measured swing foot (``swing_feedback``),
    heading integration with the measured step duration;
 5. per-leg damped-least-squares IK from a torso target (the stance hip becomes the torso attitude and height
@@ -63,6 +63,10 @@ class TeacherConfig(Presets):
     integrator_gain: float = 1.0  # k_i [1/s]
     integrator_limit: float = 0.3  # I_max [m/s]
     integrator_start: float = 0.0  # [s]
+    # anti-windup: the integrator moves by at most this much per step [m/s]; the default (2 × integrator_limit)
+    # never binds. 0.05 keeps a start from rest at a fast command from winding it up to its limit in the first step
+    # while the robot still accelerates (the data teacher: README, "The teacher's basin")
+    integrator_step_limit: float = param(0.6, gt=0, unit="m/s")
     arm_swing_gain: float = 0.6  # shoulder-pitch counter-swing per rad of opposite hip-pitch deviation
     arm_swing_limit: float = 0.2  # [rad]
     slew_linear: float = param(10.0, gt=0)  # command slew limit [m/s²] (after the env's 0.15 s low-pass)
@@ -158,8 +162,9 @@ class Teacher:
             t_step = t - self.t0
             if self.vx_samples and t > cfg.integrator_start:
                 vbar = float(np.mean(self.vx_samples))
-                self.integ = float(np.clip(self.integ + cfg.integrator_gain * (vx - vbar) * t_step,
-                                           -cfg.integrator_limit, cfg.integrator_limit))
+                step = np.clip(cfg.integrator_gain * (vx - vbar) * t_step, -cfg.integrator_step_limit,
+                               cfg.integrator_step_limit)
+                self.integ = float(np.clip(self.integ + step, -cfg.integrator_limit, cfg.integrator_limit))
             self.psi_star += wz * t_step
             self.stance, swing = swing, self.stance
             self.t0, s, self.d0 = t, 0.0, None
