@@ -313,3 +313,24 @@ def test_ankle_strategy_moves_the_centre_of_pressure_towards_a_clipped_foothold(
     off = cop_offset(dataclasses.replace(TeacherConfig(), hurry_after_steps=0))
     on = cop_offset(dataclasses.replace(TeacherConfig(), hurry_after_steps=0, ankle_gain=3.0))
     assert on > off + 0.005, (on, off)
+
+
+def test_integrator_step_limit_keeps_a_fast_start_from_winding_it_up(env):
+    """From rest at a fast command the first step's mean speed is far below the command: without the limit the
+    velocity integrator jumps to its bound after that one step; with integrator_step_limit it moves by at most it."""
+    def first_steps(cfg):
+        env.reset(seed=0)
+        teacher = Teacher(env.model, cfg)
+        teacher.reset(env.data)
+        values = []
+        while teacher.steps_taken < 1:  # up to and including the first touchdown
+            targets, info = teacher.act(env.data, (0.85, 0.0, 0.0))
+            env.step(targets)
+            values.append(info["integrator"])
+        return values
+
+    data_teacher = dataclasses.replace(TeacherConfig(), hurry_after_steps=0)
+    unlimited = first_steps(data_teacher)
+    limited = first_steps(dataclasses.replace(data_teacher, integrator_step_limit=0.05))
+    assert max(unlimited) > 0.2, unlimited
+    assert 0.0 < max(limited) <= 0.05 + 1e-12, limited
