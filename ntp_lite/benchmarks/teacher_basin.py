@@ -5,20 +5,26 @@ command, 10 s) with one noise level σ on every executed target and one warm-up,
 override: ``--set hurry_after_steps=0`` gives the default preset's data teacher, i.e. the numbers
 ``python -m ntp_lite rollout --action-noise σ --warmup W`` reports.
 Used for the README's table "The teacher's basin" (each row is one invocation of this script).
+``--protocol N`` instead runs that teacher on the first N episodes of the paper's protocol (``ntp_lite.evaluate``,
+seed 0, the commands every student is compared on) and prints its tracking error: what a teacher setting costs
+in tracking, which the data's teacher passes on to the student.
 
     .venv/bin/python -m ntp_lite.benchmarks.teacher_basin --sigma 0.03 --episodes 60 [--warmup 1.0] \\
         [--set swing_feedback=0]
+    .venv/bin/python -m ntp_lite.benchmarks.teacher_basin --protocol 100 --set hurry_after_steps=0
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 from multiprocessing import Pool
 
 import numpy as np
 
+from ntp_lite.evaluate import EvalConfig, TeacherPolicy, evaluate
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
 from ntp_lite.teacher import TeacherConfig
@@ -48,9 +54,17 @@ def basin(sigma: float, episodes: int, warmup: float = 1.0, seed: int = 0, jobs:
             "velocity_error_kept": float(np.mean(err)) if err else None}
 
 
+def protocol(episodes: int, jobs: int = 2, **teacher) -> dict:
+    cfg = dataclasses.replace(EvalConfig.default(), episodes=episodes)
+    res = evaluate(functools.partial(TeacherPolicy, TeacherConfig(**teacher)), cfg, seed=0, jobs=jobs)
+    return {"protocol_episodes": episodes, "teacher": teacher, **res.summary(cfg.bootstrap, 0)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sigma", type=float, required=True, help="OU noise std on all 20 targets [rad]")
+    p.add_argument("--sigma", type=float, default=None, help="OU noise std on all 20 targets [rad]")
+    p.add_argument("--protocol", type=int, default=None, metavar="N",
+                   help="instead: the teacher's tracking error on the first N protocol episodes")
     p.add_argument("--episodes", type=int, default=60)
     p.add_argument("--warmup", type=float, default=1.0, help="zero-command warm-up [s]; 0 = walk from t = 0")
     p.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
@@ -62,7 +76,12 @@ def main() -> None:
     for item in a.set:
         k, _, v = item.partition("=")
         over[k] = json.loads(v)
-    print(json.dumps(basin(a.sigma, a.episodes, a.warmup, a.seed, a.jobs, **over)))
+    if (a.sigma is None) == (a.protocol is None):
+        p.error("give one of --sigma and --protocol")
+    if a.protocol is not None:
+        print(json.dumps(protocol(a.protocol, a.jobs, **over)))
+    else:
+        print(json.dumps(basin(a.sigma, a.episodes, a.warmup, a.seed, a.jobs, **over)))
 
 
 if __name__ == "__main__":
