@@ -139,11 +139,10 @@ class RolloutConfig(Validated):
     # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (README, "Student")
     NOISE_MIX = (0.0, 0.01, 0.02, 0.03)
     WARMUP_MIX = (0.0, 1.0)
-    # Its velocity integrator also moves by at most 0.15 m/s per step (integrator_step_limit): without that, fast
-    # commands from rest wound it up to its limit in the first step and clean starts fell (README, "The teacher's
-    # basin"); 0.05 also stopped the falls but built the integrator up so slowly that protocol tracking suffered.
-    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX,
-               teacher=TeacherConfig(hurry_after_steps=0, integrator_step_limit=0.15))
+    # Limiting its integrator per step (integrator_step_limit 0.15) stops its falls in clean starts from rest (4 → 0
+    # of 200) but is opt-in: the students trained on such data fell more often or tracked worse (README, rows e14,
+    # e15)
+    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX, teacher=TeacherConfig(hurry_after_steps=0))
 
     @classmethod
     def default(cls) -> RolloutConfig:

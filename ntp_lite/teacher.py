@@ -63,9 +63,9 @@ class TeacherConfig(Presets):
     integrator_gain: float = 1.0  # k_i [1/s]
     integrator_limit: float = 0.3  # I_max [m/s]
     integrator_start: float = 0.0  # [s]
-    # anti-windup: the integrator moves by at most this much per step [m/s]; the default (2 × integrator_limit)
-    # never binds. 0.15 (the data teacher's) keeps a start from rest at a fast command from winding it up to its
-    # limit in the first step, while the robot still accelerates (README, "The teacher's basin")
+    # anti-windup (opt-in): the integrator moves by at most this much per step [m/s]; the default (2 ×
+    # integrator_limit) never binds. 0.15 keeps a start from rest at a fast command from winding it up to its limit
+    # in the first step, while the robot still accelerates (README, "The teacher's basin")
     integrator_step_limit: float = param(0.6, gt=0, unit="m/s")
     arm_swing_gain: float = 0.6  # shoulder-pitch counter-swing per rad of opposite hip-pitch deviation
     arm_swing_limit: float = 0.2  # [rad]
