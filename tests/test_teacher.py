@@ -317,7 +317,8 @@ def test_ankle_strategy_moves_the_centre_of_pressure_towards_a_clipped_foothold(
 
 def test_integrator_step_limit_keeps_a_fast_start_from_winding_it_up(env):
     """From rest at a fast command the first step's mean speed is far below the command: without the limit the
-    velocity integrator jumps to its bound after that one step; with integrator_step_limit it moves by at most it."""
+    velocity integrator jumps to its bound after that one step; with integrator_step_limit it moves by no more
+    than that limit."""
     def first_steps(cfg):
         env.reset(seed=0)
         teacher = Teacher(env.model, cfg)

@@ -5,8 +5,8 @@ command, 10 s) with one noise level σ on every executed target and one warm-up,
 override: ``--set hurry_after_steps=0`` gives the default preset's data teacher, i.e. the numbers
 ``python -m ntp_lite rollout --action-noise σ --warmup W`` reports.
 Used for the README's table "The teacher's basin" (each row is one invocation of this script).
-``--protocol N`` instead runs that teacher on the first N episodes of the paper's protocol (``ntp_lite.evaluate``,
-seed 0, the commands every student is compared on) and prints its tracking error: what a teacher setting costs
+``--protocol N`` instead runs that teacher on the paper's protocol with N episodes (``ntp_lite.evaluate``, seed 0,
+the commands every student is compared on) and prints its tracking error: what a teacher setting costs
 in tracking, which the data's teacher passes on to the student.
 
     .venv/bin/python -m ntp_lite.benchmarks.teacher_basin --sigma 0.03 --episodes 60 [--warmup 1.0] \\
@@ -64,7 +64,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sigma", type=float, default=None, help="OU noise std on all 20 targets [rad]")
     p.add_argument("--protocol", type=int, default=None, metavar="N",
-                   help="instead: the teacher's tracking error on the first N protocol episodes")
+                   help="instead: the teacher's tracking error on the protocol with N episodes")
     p.add_argument("--episodes", type=int, default=60)
     p.add_argument("--warmup", type=float, default=1.0, help="zero-command warm-up [s]; 0 = walk from t = 0")
     p.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
