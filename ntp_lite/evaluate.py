@@ -352,7 +352,7 @@ def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, star
             feet[b, k] = d.site_xpos[idx.foot_sites]
             g = d.contact.geom[: d.ncon]
             touch = g[(g == idx.floor_geom).any(axis=1)].ravel()
-            contact[b, k] = np.isin(idx.foot_geoms, touch)
+            contact[b, k] = (idx.foot_geoms[:, None] == touch).any(axis=1)  # np.isin, without its per-call cost
     for e in envs:
         e.close()
     refs = np.stack([reference_path(tuple(c), T + 1, env_cfg.control_dt, s[0], s[1])[1:] for c, s in

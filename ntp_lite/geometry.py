@@ -26,6 +26,8 @@ def ry(a):
 def rz(a):
     """(...,) angles [rad] -> (..., 3, 3) rotations about z."""
     c, s = np.cos(a), np.sin(a)
+    if np.ndim(a) == 0:  # one angle (the teacher, every tick): the same numbers without the stacking
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     o, z = np.ones_like(c), np.zeros_like(c)
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
@@ -77,12 +79,20 @@ def quat_xyzw_to_wxyz(q):
 
 def projected_gravity(quat_wxyz: np.ndarray) -> np.ndarray:
     """R_baseᵀ·(0, 0, -1) for a base quaternion (w, x, y, z); shape (..., 4) -> (..., 3)."""
-    w, x, y, z = np.moveaxis(np.asarray(quat_wxyz, float), -1, 0)
+    w, x, y, z = _components(quat_wxyz)
     # third row of R (R[2, :]) negated: R^T e_z = R[2, :]
-    return -np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
+    row = [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
+    return -(np.array(row) if isinstance(w, float) else np.stack(row, axis=-1))
 
 
 def yaw_of(quat_wxyz: np.ndarray) -> np.ndarray:
     """Heading (yaw) of a quaternion (w, x, y, z) [rad]."""
-    w, x, y, z = np.moveaxis(np.asarray(quat_wxyz, float), -1, 0)
+    w, x, y, z = _components(quat_wxyz)
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _components(quat_wxyz):
+    """w, x, y, z of (..., 4) quaternions; Python floats for a single one (the env and the teacher, every step),
+    which give the same IEEE double arithmetic as numpy at a fraction of the per-call cost."""
+    q = np.asarray(quat_wxyz, float)
+    return q.tolist() if q.ndim == 1 else np.moveaxis(q, -1, 0)

@@ -164,13 +164,15 @@ class DigitEnv(gym.Env):
             diverged = False
         self.data.ctrl[:] = a
         self.command = self.command + self._alpha * (self.command_raw - self.command)
-        for _ in range(self.config.substeps):
-            if self._push_steps > 0:
-                self.data.xfrc_applied[self.idx.torso, :3] = self._push_force
-                self._push_steps -= 1
-            else:
-                self.data.xfrc_applied[self.idx.torso, :3] = 0.0
-            mujoco.mj_step(self.model, self.data)
+        n = self.config.substeps  # physics steps per control step: the push's first, then the rest at once
+        k = min(self._push_steps, n)
+        if k:
+            self.data.xfrc_applied[self.idx.torso, :3] = self._push_force
+            mujoco.mj_step(self.model, self.data, k)
+            self._push_steps -= k
+        if n > k:
+            self.data.xfrc_applied[self.idx.torso, :3] = 0.0
+            mujoco.mj_step(self.model, self.data, n - k)
         self.steps += 1
         diverged = diverged or not self._state_ok()
         fell = diverged or self._fallen()

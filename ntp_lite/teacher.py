@@ -140,12 +140,9 @@ class Teacher:
         return self.cmd
 
     def _swing_contact(self, data, swing: int) -> bool:
-        g = self.idx.foot_geoms[swing]
-        for i in range(data.ncon):
-            c = data.contact[i]
-            if (c.geom1 == g or c.geom2 == g) and (c.geom1 == self.idx.floor_geom or c.geom2 == self.idx.floor_geom):
-                return True
-        return False
+        pairs = data.contact.geom[:data.ncon]
+        foot, floor = pairs == self.idx.foot_geoms[swing], pairs == self.idx.floor_geom
+        return bool((foot.any(axis=1) & floor.any(axis=1)).any())
 
     def act(self, data: mujoco.MjData, command) -> tuple[np.ndarray, dict]:
         """One 50 Hz tick. ``command`` = (vx [m/s], vy [m/s], yaw rate [rad/s]) in the heading frame."""
@@ -206,10 +203,12 @@ class Teacher:
         hurry = cfg.step_hurry if excess > 0 and self.steps_taken >= cfg.hurry_after_steps else 0.0
         self.phase = s + 0.02 / T * (1.0 + hurry)  # the clock for the next tick
         wanted = np.array([ux, uy])
-        ux = float(np.clip(ux, -cfg.max_step_x, cfg.max_step_x))
-        uy = -sigma * float(np.clip(abs(uy), lo, hi)) if np.sign(uy) == -sigma else -sigma * lo
-        cop_limit = np.array(cfg.ankle_cop_limit)
-        cop = np.clip(cfg.ankle_gain * (wanted - (ux, uy)), -cop_limit, cop_limit)  # heading frame, from the sole
+        ux = _clip(float(ux), -cfg.max_step_x, cfg.max_step_x)
+        uy = -sigma * _clip(abs(float(uy)), lo, hi) if np.sign(uy) == -sigma else -sigma * lo
+        cop = None  # the ankle strategy's centre of pressure: heading frame, from the sole
+        if cfg.ankle_gain:
+            cop_limit = np.array(cfg.ankle_cop_limit)
+            cop = np.clip(cfg.ankle_gain * (wanted - (ux, uy)), -cop_limit, cop_limit)
 
         # --- 3.6 swing trajectory ----------------------------------------------------------------------------------
         if self.d0 is None:
@@ -242,7 +241,7 @@ class Teacher:
         if s < cfg.knee_ff_ramp:
             tau[sw_off + 3] += (1.0 - alpha) * knee_g[swing]
         tau[st_off + 0] += -sigma * cfg.hip_roll_support * alpha
-        if np.any(cop):  # 3.10b ankle strategy: the moment on the sole that puts the ground reaction at the CoP
+        if cop is not None and np.any(cop):  # 3.10b ankle strategy: the moment that puts the ground reaction at the CoP
             moment = Rh @ np.array([-cop[1], cop[0], 0.0]) * self.mass * G  # (−Δy, Δx)·M·g, heading → world
             toes = [self.jid[ACTUATED_JOINTS[st_off + j]] for j in (4, 5)]  # stance toe_pitch, toe_roll
             axes = np.stack([data.xaxis[j] for j in toes], axis=1)[:2]
@@ -259,10 +258,10 @@ class Teacher:
         dev_l = qj[2] - self.q_nom[2]
         dev_r = qj[8] - self.q_nom[8]
         g, lim = cfg.arm_swing_gain, cfg.arm_swing_limit
-        targets[self.slot["left_shoulder_pitch"]] += float(np.clip(-g * dev_r, -lim, lim))
-        targets[self.slot["right_shoulder_pitch"]] += float(np.clip(-g * dev_l, -lim, lim))
+        targets[self.slot["left_shoulder_pitch"]] += _clip(float(-g * dev_r), -lim, lim)
+        targets[self.slot["right_shoulder_pitch"]] += _clip(float(-g * dev_l), -lim, lim)
         targets = targets + tau / self.kp
-        targets = np.clip(targets, self.lo, self.hi)
+        targets = np.minimum(np.maximum(targets, self.lo), self.hi)
         info = {"phase": s, "stance": self.stance, "foothold": (ux, uy), "ik_error": ik_err,
                 "integrator": self.integ, "psi_star": self.psi_star, "swing_target": p_sw_star}
         return targets, info
@@ -275,7 +274,7 @@ class Teacher:
         dk = self.leg_dofs[side][3]
         col = jacp[:, dk] - jacp[:, self.tarsus_dof[side]]
         tau = float(col @ np.array([0.0, 0.0, -self.mass * G]))
-        return float(np.clip(tau, -self.cfg.knee_ff_limit, self.cfg.knee_ff_limit))
+        return _clip(tau, -self.cfg.knee_ff_limit, self.cfg.knee_ff_limit)
 
     def _ik(self, data, base_pos, base_quat, targets_pose):
         """Per-leg DLS IK on the scratch data; returns (12,) leg targets in slot order and the final error norm."""
@@ -284,6 +283,10 @@ class Teacher:
         sd.qpos[0:3] = base_pos
         sd.qpos[3:7] = base_quat
         jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        # task Jacobian (position; half the rotation; Fortran order, as the matmuls below have always seen it: the
+        # memory layout picks the BLAS path, and with it the last bits) and error, per leg
+        J, e = np.empty((6, 6), order="F"), np.empty(6)
+        damping = cfg.ik_damping * np.eye(6)
         done = [False, False]
         err_norm = [0.0, 0.0]
         for _ in range(cfg.ik_iterations):
@@ -296,28 +299,31 @@ class Teacher:
                     continue
                 p_t, R_t = targets_pose[k]
                 site = self.idx.foot_sites[k]
-                p = sd.site_xpos[site]
                 R = sd.site_xmat[site].reshape(3, 3)
-                e_p = p_t - p
+                e[:3] = p_t - sd.site_xpos[site]
                 # ½·Σ_k r_k × r*_k = ½·vee(R*·Rᵀ − R·R*ᵀ)
                 Sk = R_t @ R.T - R @ R_t.T
-                e_R = 0.5 * np.array([Sk[2, 1], Sk[0, 2], Sk[1, 0]])
-                e = np.concatenate([e_p, 0.5 * e_R])
-                err_norm[k] = float(np.linalg.norm(e))
+                e[3], e[4], e[5] = 0.25 * Sk[2, 1], 0.25 * Sk[0, 2], 0.25 * Sk[1, 0]
+                err_norm[k] = float(np.sqrt(e @ e))
                 if err_norm[k] < cfg.ik_tolerance:
                     done[k] = True
                     continue
                 mujoco.mj_jacSite(m, sd, jacp, jacr, site)
-                dofs = self.leg_dofs[k]
-                J = np.vstack([jacp[:, dofs], 0.5 * jacr[:, dofs]])
-                td = self.tarsus_dof[k]
-                J[:, 3] -= np.concatenate([jacp[:, td], 0.5 * jacr[:, td]])
-                dq = J.T @ np.linalg.solve(J @ J.T + cfg.ik_damping * np.eye(6), e)
-                sd.qpos[self.leg_qpos[k]] += np.clip(dq, -cfg.ik_step_clip, cfg.ik_step_clip)
+                dofs, td = self.leg_dofs[k], self.tarsus_dof[k]
+                J[:3], J[3:] = jacp[:, dofs], 0.5 * jacr[:, dofs]
+                J[:3, 3] -= jacp[:, td]
+                J[3:, 3] -= 0.5 * jacr[:, td]
+                dq = J.T @ np.linalg.solve(J @ J.T + damping, e)
+                sd.qpos[self.leg_qpos[k]] += np.minimum(np.maximum(dq, -cfg.ik_step_clip), cfg.ik_step_clip)
             if all(done):
                 break
         q = np.concatenate([sd.qpos[self.leg_qpos[0]], sd.qpos[self.leg_qpos[1]]])
         return q, max(err_norm)
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``np.clip`` for one float (same result, NaN included), without its per-call cost."""
+    return min(max(x, lo), hi)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
