@@ -188,7 +188,8 @@ def test_torchrun_two_cpu_processes_match_one(tmp_path, data, capsys):
     two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                           *args, "--out", str(tmp_path / "two")], env=env, cwd=ROOT, capture_output=True,
                          text=True, timeout=300)
-    assert two.returncode == 0, two.stderr[-2000:]
+    # a rank's own error comes first in stderr, torchrun's summary of it last: keep both
+    assert two.returncode == 0, f"{two.stderr[:3000]}\n[...]\n{two.stderr[-1500:]}"
     assert cli.main([*args[2:], "--out", str(tmp_path / "one")]) == 0  # the same command, in this process
     r1 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     r2 = json.loads(two.stdout.strip().splitlines()[-1])
