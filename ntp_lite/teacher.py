@@ -303,7 +303,7 @@ class Teacher:
                 e[:3] = p_t - sd.site_xpos[site]
                 # ½·Σ_k r_k × r*_k = ½·vee(R*·Rᵀ − R·R*ᵀ)
                 Sk = R_t @ R.T - R @ R_t.T
-                e[3], e[4], e[5] = 0.25 * Sk[2, 1], 0.25 * Sk[0, 2], 0.25 * Sk[1, 0]
+                e[3], e[4], e[5] = 0.25 * Sk[2, 1], 0.25 * Sk[0, 2], 0.25 * Sk[1, 0]  # ½ · (½·vee): rotation weighs ½
                 err_norm[k] = float(np.sqrt(e @ e))
                 if err_norm[k] < cfg.ik_tolerance:
                     done[k] = True
