@@ -38,7 +38,7 @@ from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset,
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
-from ntp_lite.sim import DigitEnv, EnvConfig
+from ntp_lite.sim import DigitEnv, EnvConfig, feet_on_floor
 from ntp_lite.teacher import Teacher, TeacherConfig
 
 
@@ -350,9 +350,7 @@ def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, star
             qj[b, k] = obs[b, OBS_FIELDS["joint_pos"]]
             dqj[b, k] = obs[b, OBS_FIELDS["joint_vel"]]
             feet[b, k] = d.site_xpos[idx.foot_sites]
-            g = d.contact.geom[: d.ncon]
-            touch = g[(g == idx.floor_geom).any(axis=1)].ravel()
-            contact[b, k] = (idx.foot_geoms[:, None] == touch).any(axis=1)  # np.isin, without its per-call cost
+            contact[b, k] = feet_on_floor(d, idx)
     for e in envs:
         e.close()
     refs = np.stack([reference_path(tuple(c), T + 1, env_cfg.control_dt, s[0], s[1])[1:] for c, s in

@@ -81,6 +81,13 @@ def fallen(data: mujoco.MjData, config: EnvConfig) -> bool:
     return bool(data.qpos[2] < config.fall_height or tilt > config.max_tilt)
 
 
+def feet_on_floor(data: mujoco.MjData, idx: Indices) -> np.ndarray:
+    """(2,) bool: which foot (left, right) touches the floor in the current contacts."""
+    pairs = data.contact.geom[: data.ncon]
+    touch = pairs[(pairs == idx.floor_geom).any(axis=1)].ravel()
+    return (idx.foot_geoms[:, None] == touch).any(axis=1)
+
+
 def state_ok(data: mujoco.MjData) -> bool:
     """No NaN/inf and no MuJoCo bad-qpos/qvel/qacc warning: the simulation has not diverged."""
     warn = any(data.warning[w].number > 0 for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,

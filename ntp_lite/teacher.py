@@ -34,6 +34,7 @@ import numpy as np
 from ntp_lite.config import ConfigError, Presets, param
 from ntp_lite.geometry import rz, yaw_of
 from ntp_lite.robot import ACTUATED_JOINTS, LEG_ACTUATED, SERVO_GAINS, TARSUS_C0, Indices
+from ntp_lite.sim import feet_on_floor
 
 G = 9.81
 
@@ -139,11 +140,6 @@ class Teacher:
         self.cmd = self.cmd + np.clip(c - self.cmd, -lim, lim)
         return self.cmd
 
-    def _swing_contact(self, data, swing: int) -> bool:
-        pairs = data.contact.geom[:data.ncon]
-        foot, floor = pairs == self.idx.foot_geoms[swing], pairs == self.idx.floor_geom
-        return bool((foot.any(axis=1) & floor.any(axis=1)).any())
-
     def act(self, data: mujoco.MjData, command) -> tuple[np.ndarray, dict]:
         """One 50 Hz tick. ``command`` = (vx [m/s], vy [m/s], yaw rate [rad/s]) in the heading frame."""
         cfg, m = self.cfg, self.model
@@ -155,7 +151,7 @@ class Teacher:
         # --- 3.1 gait clock ----------------------------------------------------------------------------------------
         s = self.phase
         swing = 1 - self.stance
-        if s >= 1.0 - 1e-9 or (s > cfg.touchdown_after and self._swing_contact(data, swing)):
+        if s >= 1.0 - 1e-9 or (s > cfg.touchdown_after and feet_on_floor(data, self.idx)[swing]):
             t_step = t - self.t0
             if self.vx_samples and t > cfg.integrator_start:
                 vbar = float(np.mean(self.vx_samples))
