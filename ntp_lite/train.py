@@ -327,7 +327,10 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
         done = json.loads(metrics_path.read_text())
         if done.get("config_hash") == run_hash and done.get("complete"):
             done.pop("config_hash")
-            return TrainResult(**{**done, "reused": True})
+            # the files are where the run was found, whatever path the run itself recorded (a moved or copied run)
+            here = {"checkpoint": str(workdir / "model.safetensors"), "workdir": str(workdir),
+                    "log": str(workdir / "log.csv")}
+            return TrainResult(**{**done, **here, "reused": True})
 
     train_eps, val_eps, val_source = split_episodes(datasets, cfg)
     if not any(bool(np.any(e.has_action)) for e in train_eps):

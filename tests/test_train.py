@@ -90,6 +90,10 @@ def test_same_seed_same_bytes_other_seed_other_weights(tmp_path, data):
     assert Path(a.checkpoint).read_bytes() != Path(c.checkpoint).read_bytes()
     again = train(cfg, [data], tmp_path / "a", progress=False)  # a finished run of the same config is reused
     assert again.reused and again.checkpoint == a.checkpoint
+    moved = shutil.move(tmp_path / "a", tmp_path / "moved")  # a finished run copied or moved elsewhere
+    found = train(cfg, [data], moved, progress=False)
+    assert found.reused and found.checkpoint == str(moved / "model.safetensors") and Path(found.checkpoint).is_file()
+    assert found.workdir == str(moved) and Path(found.log).is_file()
 
 
 def test_run_folder_depends_on_the_data_not_on_where_it_lies(tmp_path, data):
