@@ -309,6 +309,11 @@ def _write_log(path: Path, rows: list[dict]) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
+def _run_files(workdir: Path) -> dict[str, str]:
+    """Where a run folder's files lie: the paths a :class:`TrainResult` reports."""
+    return {"checkpoint": str(workdir / "model.safetensors"), "workdir": str(workdir), "log": str(workdir / "log.csv")}
+
+
 def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = False, stop_after: int | None = None,
           progress: bool | None = None) -> TrainResult:
     """Train on ``datasets`` (TrajectoryDataset objects or dataset folders), writing into ``workdir``.
@@ -328,9 +333,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
         if done.get("config_hash") == run_hash and done.get("complete"):
             done.pop("config_hash")
             # the files are where the run was found, whatever path the run itself recorded (a moved or copied run)
-            here = {"checkpoint": str(workdir / "model.safetensors"), "workdir": str(workdir),
-                    "log": str(workdir / "log.csv")}
-            return TrainResult(**{**done, **here, "reused": True})
+            return TrainResult(**{**done, **_run_files(workdir), "reused": True})
 
     train_eps, val_eps, val_source = split_episodes(datasets, cfg)
     if not any(bool(np.any(e.has_action)) for e in train_eps):
@@ -473,9 +476,8 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
         val = box[0]
     result = TrainResult(steps=done, train_loss=last_loss, **val,
                          samples_per_second=samples / train_time if train_time else 0.0,
-                         checkpoint=str(workdir / "model.safetensors"), workdir=str(workdir), log=str(log_path),
-                         n_params=model.num_parameters(), train_episodes=n_train_eps, val_episodes=n_val_eps,
-                         val_source=val_source, complete=done == cfg.steps)
+                         **_run_files(workdir), n_params=model.num_parameters(), train_episodes=n_train_eps,
+                         val_episodes=n_val_eps, val_source=val_source, complete=done == cfg.steps)
     if rank == 0 and result.complete:
         atomic_write_text(workdir / "metrics.json",
                           json.dumps({**result.to_dict(), "config_hash": run_hash}, indent=2, sort_keys=True))
