@@ -46,7 +46,8 @@ _EXPORTS.update({name: "ntp_lite.retarget" for name in (
 _EXPORTS.update({"ModelConfig": "ntp_lite.model", "NTPTransformer": "ntp_lite.model",
                  "EpisodeWindows": "ntp_lite.tokens", "Normalizer": "ntp_lite.tokens",
                  "StudentPolicy": "ntp_lite.policy", "load_checkpoint": "ntp_lite.policy",
-                 "TrainConfig": "ntp_lite.train", "train": "ntp_lite.train"})
+                 "TrainConfig": "ntp_lite.train", "train": "ntp_lite.train",
+                 "SelectConfig": "ntp_lite.selection", "select": "ntp_lite.selection"})
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 

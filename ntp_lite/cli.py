@@ -23,6 +23,7 @@ STAGES: dict[str, tuple[str, str]] = {
     "rollout": ("ntp_lite.rollouts", "roll out the teacher or the model-based variant into a dataset"),
     "retarget": ("ntp_lite.retarget", "retarget human motion to the robot into an obs-only dataset"),
     "train": ("ntp_lite.train", "train the causal transformer by masked next-token prediction"),
+    "select": ("ntp_lite.selection", "choose among a run's kept checkpoints by closed-loop validation"),
     "evaluate": ("ntp_lite.evaluate", "closed-loop tracking-error evaluation of a policy"),
     "study": ("ntp_lite.studies", "the paper's studies (ablations, scaling, action-free data, seeds, correlation)"),
     "ship": ("ntp_lite.policy", "ship a trained checkpoint inside the package as the default student"),

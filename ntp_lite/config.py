@@ -166,7 +166,7 @@ def config_hash(*cfgs: Any, length: int = 12) -> str:
 
 #: Each stage's folder under a run's ``out`` (``python -m ntp_lite STAGE --out DIR``)
 STAGE_FOLDERS = {"robot": "robot", "rollout": "datasets", "retarget": "retarget", "train": "train",
-                 "evaluate": "eval"}
+                 "select": "select", "evaluate": "eval"}
 
 
 def stage_dir(out: str | Path, stage: str, name: str, *key: Any) -> Path:

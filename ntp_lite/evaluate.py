@@ -364,7 +364,10 @@ def run_cases(policy_factory, cases: pd.DataFrame, cfg: EvalConfig | None = None
     """Roll out every case (one episode each) and return the traces in the cases' order.
 
     Cases of one group (friction, payload, legs) share a compiled model and are stepped in lockstep batches of at
-    most ``cfg.batch`` envs with one batched policy call per tick; batches run in ``jobs`` processes.
+    most ``cfg.batch`` envs with one batched policy call per tick; batches run in ``jobs`` processes, as many
+    batches per process (245 episodes on 2 processes: 8 batches of 30–31, not 7 of 35, the last of which would
+    leave a process idle). The batch size does not change the episodes: a student's 245 protocol episodes came out
+    bit for bit the same in 8 batches as in 7.
     ``policy_factory()`` returns a fresh :class:`BatchPolicy` per batch (picklable when ``jobs > 1``).
     """
     cfg = cfg or EvalConfig.default()
@@ -373,6 +376,7 @@ def run_cases(policy_factory, cases: pd.DataFrame, cfg: EvalConfig | None = None
     batches = []
     for _, g in cases.groupby(GROUP, sort=False, dropna=False):
         n = max(min(jobs, len(g)), -(-len(g) // cfg.batch))
+        n = min(len(g), -(-n // jobs) * jobs)  # a multiple of ``jobs``: equal batches, no worker idle at the end
         batches += [g.iloc[ix] for ix in np.array_split(np.arange(len(g)), n)]
     if jobs > 1 and len(batches) > 1:
         from joblib import Parallel, delayed

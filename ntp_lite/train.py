@@ -38,6 +38,7 @@ from ntp_lite.config import (
     ConfigError,
     NtpLiteError,
     Presets,
+    atomic_write_bytes,
     atomic_write_text,
     config_hash,
     for_preset,
@@ -88,6 +89,15 @@ class TrainConfig(Presets):
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
     ckpt_interval: int = param(500, ge=1, integer=True)
+    # also keep the weights of the last N checkpoints before the final one (every ``ckpt_interval`` steps) as
+    # ``model_step<S>.safetensors``: the candidates of closed-loop checkpoint selection (``ntp_lite.selection``);
+    # 0 = only the final weights. Keeping changes nothing in the optimisation (the same bytes at every step)
+    keep_checkpoints: int = param(0, ge=0, integer=True)
+
+    def kept_steps(self) -> list[int]:
+        """The steps whose weights are kept beside the final ones (``keep_checkpoints``), in order."""
+        steps = list(range(self.ckpt_interval, self.steps, self.ckpt_interval))
+        return steps[len(steps) - self.keep_checkpoints:] if self.keep_checkpoints else []
 
     def _cross_checks(self) -> None:
         if not isinstance(self.model, ModelConfig):
@@ -126,6 +136,7 @@ class TrainResult:
     val_source: str  # which episodes validation uses
     complete: bool  # False when stopped early by ``stop_after``
     reused: bool = False
+    kept: tuple[str, ...] = ()  # earlier weights kept beside the final ones (``TrainConfig.keep_checkpoints``)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -309,9 +320,15 @@ def _write_log(path: Path, rows: list[dict]) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
-def _run_files(workdir: Path) -> dict[str, str]:
+def kept_checkpoint(workdir: Path, step: int) -> Path:
+    """Where a run keeps the weights of ``step`` (``TrainConfig.keep_checkpoints``)."""
+    return Path(workdir) / f"model_step{step}.safetensors"
+
+
+def _run_files(workdir: Path, cfg: TrainConfig) -> dict:
     """Where a run folder's files lie: the paths a :class:`TrainResult` reports."""
-    return {"checkpoint": str(workdir / "model.safetensors"), "workdir": str(workdir), "log": str(workdir / "log.csv")}
+    return {"checkpoint": str(workdir / "model.safetensors"), "workdir": str(workdir), "log": str(workdir / "log.csv"),
+            "kept": tuple(str(kept_checkpoint(workdir, s)) for s in cfg.kept_steps())}
 
 
 def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = False, stop_after: int | None = None,
@@ -333,7 +350,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
         if done.get("config_hash") == run_hash and done.get("complete"):
             done.pop("config_hash")
             # the files are where the run was found, whatever path the run itself recorded (a moved or copied run)
-            return TrainResult(**{**done, **_run_files(workdir), "reused": True})
+            return TrainResult(**{**done, **_run_files(workdir, cfg), "reused": True})
 
     train_eps, val_eps, val_source = split_episodes(datasets, cfg)
     if not any(bool(np.any(e.has_action)) for e in train_eps):
@@ -435,6 +452,7 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
                disable=True if quiet else (None if progress is None else False))
     t_run = time.perf_counter()
     step = start
+    kept = set(cfg.kept_steps())
     for step in range(start, end):
         t0 = time.perf_counter()
         stage = stage_at(cfg, step)
@@ -464,7 +482,9 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
                          "samples_per_second": f"{samples / max(train_time, 1e-9):.1f}",
                          "elapsed_s": f"{time.perf_counter() - t_run:.2f}"})
         if rank == 0 and (done % cfg.ckpt_interval == 0 or is_last):
-            save_checkpoint(workdir, model, opt, normalizer, cfg, done, run_hash, extra={"data": data})
+            path = save_checkpoint(workdir, model, opt, normalizer, cfg, done, run_hash, extra={"data": data})
+            if done in kept:
+                atomic_write_bytes(kept_checkpoint(workdir, done), path.read_bytes())
             _write_log(log_path, rows)
     bar.close()
     done = end
@@ -476,7 +496,7 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
         val = box[0]
     result = TrainResult(steps=done, train_loss=last_loss, **val,
                          samples_per_second=samples / train_time if train_time else 0.0,
-                         **_run_files(workdir), n_params=model.num_parameters(), train_episodes=n_train_eps,
+                         **_run_files(workdir, cfg), n_params=model.num_parameters(), train_episodes=n_train_eps,
                          val_episodes=n_val_eps, val_source=val_source, complete=done == cfg.steps)
     if rank == 0 and result.complete:
         atomic_write_text(workdir / "metrics.json",
@@ -543,6 +563,9 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--staged", action="store_true", help="pre-train on observations, then fine-tune")
     parser.add_argument("--action-input-noise", type=float, default=None, metavar="STD",
                         help="Gaussian noise (normalised units) on the previous-action inputs while training")
+    parser.add_argument("--keep-checkpoints", type=int, default=None, metavar="N",
+                        help="also keep the weights of the last N checkpoints (every ckpt_interval steps) for "
+                             "`ntp_lite select` (closed-loop checkpoint selection)")
     parser.add_argument("--dagger-rounds", type=int, default=0, metavar="N",
                         help="departs from the paper: N rounds of student rollouts relabelled by the teacher, each "
                              "followed by retraining on the aggregate (ntp_lite.dagger); 0 = off")
@@ -561,7 +584,8 @@ def config_from_args(args) -> TrainConfig:
                                        ("alignment", args.alignment), ("loss", args.loss)) if v is not None}
     mcfg = mcfg.replace(**model_changes)
     changes = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
-                                 ("device", args.device), ("action_input_noise", args.action_input_noise))
+                                 ("device", args.device), ("action_input_noise", args.action_input_noise),
+                                 ("keep_checkpoints", args.keep_checkpoints))
                if v is not None}
     if args.staged:
         changes["staged"] = True

@@ -96,6 +96,24 @@ def test_same_seed_same_bytes_other_seed_other_weights(tmp_path, data):
     assert found.workdir == str(moved) and Path(found.log).is_file()
 
 
+def test_kept_checkpoints_are_the_weights_at_their_steps_and_leave_training_unchanged(tmp_path, data):
+    cfg = TrainConfig.tiny().replace(steps=40, ckpt_interval=10, eval_interval=20)
+    kept = cfg.replace(keep_checkpoints=2)
+    assert kept.kept_steps() == [20, 30] and cfg.kept_steps() == [] and kept.replace(keep_checkpoints=9).kept_steps() \
+        == [10, 20, 30]
+    plain, r = train(cfg, [data], tmp_path / "plain", progress=False), train(kept, [data], tmp_path / "kept",
+                                                                             progress=False)
+    assert Path(plain.checkpoint).read_bytes() != Path(r.checkpoint).read_bytes()  # the config (metadata) differs
+    assert load_file(plain.checkpoint).keys() == load_file(r.checkpoint).keys()
+    for k, v in load_file(plain.checkpoint).items():  # ... the optimisation does not
+        assert torch.equal(v, load_file(r.checkpoint)[k]), k
+    assert r.kept == tuple(str(tmp_path / "kept" / f"model_step{s}.safetensors") for s in (20, 30))
+    at20 = train(kept, [data], tmp_path / "at20", stop_after=20, progress=False)
+    assert Path(r.kept[0]).read_bytes() == Path(at20.checkpoint).read_bytes()
+    assert load_checkpoint(r.kept[1])[2]["step"] == 30
+    assert train(kept, [data], tmp_path / "kept", progress=False).kept == r.kept  # a reused run reports them too
+
+
 def test_run_folder_depends_on_the_data_not_on_where_it_lies(tmp_path, data):
     cfg = TrainConfig.tiny().replace(steps=2, eval_interval=2, ckpt_interval=2, log_interval=2, warmup_steps=0)
     copy = shutil.copytree(data, tmp_path / "elsewhere" / "renamed")
@@ -184,6 +202,10 @@ def test_cli_prints_the_metrics_json_last(tmp_path, data, capsys):
     for key in ("steps", "train_loss", "val_prediction_error", "samples_per_second", "checkpoint"):
         assert key in out, key
     assert out["steps"] == 8 and Path(out["checkpoint"]).is_file() and out["samples_per_second"] > 0
+    assert cli.main(["train", "--data", str(data), "--preset", "tiny", "--keep-checkpoints", "1", "--out",
+                     str(tmp_path)]) == 0  # 60 steps, checkpoints every 30: step 30 kept
+    kept = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["kept"]
+    assert [Path(k).name for k in kept] == ["model_step30.safetensors"] and Path(kept[0]).is_file()
 
 
 def test_torchrun_two_cpu_processes_match_one(tmp_path, data, capsys):

@@ -1,0 +1,130 @@
+"""Closed-loop checkpoint selection: of the weights training kept, the ones that track best on validation commands.
+
+Why. The weights one training run passes through differ in closed loop as much as training seeds do, at equal
+held-out prediction error (README, "Nearby weights differ as much as training seeds": one run's weights at steps
+3,000, 3,500 and 4,000 fall in 0, 45 and 5 of 245 protocol episodes, prediction errors 0.090, 0.090 and 0.091),
+while a given set of weights falls at about the same rate on other commands. The prediction error cannot tell
+such weights apart; a closed-loop evaluation on commands of their own can.
+
+What. ``TrainConfig.keep_checkpoints`` keeps a run's weights at its last checkpoint steps beside the final ones;
+:func:`select` evaluates each candidate on ``episodes`` validation episodes of the paper's protocol and returns the
+one with the lowest mean tracking error (a fallen robot keeps accumulating error, so falls count in it; a tie goes
+to the later step). Validation commands are the protocol's distribution drawn with seed
+``VALIDATION_SEED + seed``, never the commands a protocol evaluation at seed 0 … 999,999 uses, so the protocol
+numbers of the chosen weights are measured on commands the choice did not see.
+
+A kit choice, not the paper's (which does not say how its checkpoint was chosen), labelled and opt-in: the
+default preset's shipped-student recipe selects (``ntp_lite.reproduce.STUDENTS``), the faithful student does not.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, param, stage_dir, write_config_json
+from ntp_lite.evaluate import EvalConfig
+
+VALIDATION_SEED = 1_000_000  # validation commands: the protocol's distribution, seed VALIDATION_SEED + run seed
+_KEPT = re.compile(r"model_step(\d+)\.safetensors")
+
+
+@dataclass(frozen=True)
+class SelectConfig(Presets):
+    episodes: int = param(100, ge=1, integer=True)  # validation episodes per candidate
+    eval: EvalConfig = field(default_factory=EvalConfig.default)  # episode length, command ranges, batching
+
+    def _cross_checks(self) -> None:
+        if not isinstance(self.eval, EvalConfig):
+            raise ConfigError(f"SelectConfig.eval: expected an EvalConfig, got {type(self.eval).__name__}")
+
+    @classmethod
+    def tiny(cls) -> SelectConfig:
+        return cls(episodes=2, eval=EvalConfig.tiny())
+
+    def validation(self) -> EvalConfig:
+        """The evaluation config of the validation episodes (the protocol's, with ``episodes`` of them)."""
+        return dataclasses.replace(self.eval, episodes=self.episodes)
+
+
+def candidates(paths) -> list[Path]:
+    """Checkpoint files from ``paths``: a file is itself; a training run folder gives its kept weights
+    (``model_step<S>.safetensors``) by step, then its final ``model.safetensors``."""
+    out = []
+    for p in map(Path, paths):
+        if p.is_file():
+            out.append(p)
+        elif p.is_dir():
+            if not (p / "model.safetensors").is_file():
+                raise ConfigError(f"--checkpoints: {str(p)!r} is a folder without model.safetensors (not a "
+                                  "training run)")
+            kept = sorted((int(m.group(1)), f) for f in p.iterdir() if (m := _KEPT.fullmatch(f.name)))
+            out += [f for _, f in kept] + [p / "model.safetensors"]
+        else:
+            raise ConfigError(f"--checkpoints: {str(p)!r} does not exist")
+    if not out:
+        raise ConfigError("--checkpoints: no checkpoint given")
+    return out
+
+
+def select(checkpoints, cfg: SelectConfig | None = None, out: str | Path = "runs", *, seed: int = 0,
+           jobs: int = 1) -> dict:
+    """Evaluate each checkpoint on the validation commands (cached under ``out/eval/`` like any evaluation) and
+    return the chosen one with every candidate's numbers."""
+    from ntp_lite.checkpoint import load_checkpoint
+
+    evaluate = importlib.import_module("ntp_lite.evaluate")  # the module (the package exports its function)
+
+    cfg = cfg or SelectConfig.default()
+    vcfg, vseed = cfg.validation(), VALIDATION_SEED + seed
+    rows = []
+    for ck in candidates(checkpoints):
+        step = load_checkpoint(ck)[2].get("step")  # a corrupt file fails here, naming it
+        m = evaluate.run(vcfg, out, seed=vseed, jobs=jobs, policy=ck)
+        rows.append({"checkpoint": str(ck), "step": step, "tracking_error_mean": m["tracking_error_mean"],
+                     "tracking_error_ci95": m["tracking_error_ci95"], "falls": m["falls"],
+                     "episodes": m["episodes"]})
+    best = min(rows, key=lambda r: (r["tracking_error_mean"], -(r["step"] or 0)))
+    return {"checkpoint": best["checkpoint"], "step": best["step"], "validation_seed": vseed,
+            "validation_episodes": vcfg.episodes, "validation_tracking_error": best["tracking_error_mean"],
+            "validation_falls": best["falls"], "candidates": rows}
+
+
+def run(cfg: SelectConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, checkpoints) -> dict:
+    """The ``select`` stage: :func:`select`, its result and config written to ``out/select/select-<hash>/``
+    (hash of the config, seed and the candidates' bytes). Returns the CLI's metrics."""
+    import hashlib
+
+    files = candidates(checkpoints)
+    ids = [hashlib.sha256(f.read_bytes()).hexdigest() for f in files]
+    folder = stage_dir(out, "select", "select", cfg, seed, ids)
+    result = select(files, cfg, out, seed=seed, jobs=jobs)  # each evaluation is reused when done
+    folder.mkdir(parents=True, exist_ok=True)
+    write_config_json(folder / "config.json", select=cfg, seed=seed, candidates=[str(f) for f in files])
+    atomic_write_text(folder / "selection.json", json.dumps(result, indent=2, sort_keys=True) + "\n")
+    return {**result, "selection": str(folder / "selection.json")}
+
+
+def add_cli_arguments(parser) -> None:
+    parser.add_argument("--checkpoints", nargs="+", required=True, metavar="PATH",
+                        help="checkpoint files or training run folders (a folder: its kept weights and its final "
+                             "ones; keep them with TrainConfig.keep_checkpoints)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="validation episodes per candidate (default: the preset's, 100)")
+    parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+
+
+def run_cli(args) -> dict:
+    cfg = for_preset(SelectConfig, args.preset)
+    if args.episodes is not None:
+        if args.episodes < 1:
+            raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
+        cfg = dataclasses.replace(cfg, episodes=args.episodes)
+    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, checkpoints=args.checkpoints)
+
+
+__all__ = ["SelectConfig", "VALIDATION_SEED", "candidates", "select", "run"]
