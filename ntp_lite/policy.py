@@ -293,8 +293,8 @@ def ship(checkpoint: str | Path, evaluation: str | Path | dict | None = None) ->
 def add_cli_arguments(parser) -> None:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--checkpoint", help="model.safetensors (or its train-* folder) to ship")
-    which.add_argument("--results", help="a `reproduce` run's results.json: ship its student (`select`'s choice, "
-                                         "else `train`'s) with its protocol evaluation (`evaluate_student`)")
+    which.add_argument("--results", help="a `reproduce` run's results.json: ship its student (`train`) with its "
+                                         "protocol evaluation (`evaluate_student`)")
     parser.add_argument("--evaluation", default=None,
                         help="with --checkpoint: file holding the JSON line of `ntp_lite evaluate --policy CKPT`")
 
@@ -308,9 +308,7 @@ def ship_results(results: str | Path) -> dict:
     for key, field in (("train", "checkpoint"), ("evaluate_student", "tracking_error_mean")):
         if field not in r.get(key, {}):
             raise CheckpointError(f"{results}: field {key}.{field} is missing (has the run reached that stage?)")
-    from ntp_lite.reproduce import student_checkpoint
-
-    return ship(student_checkpoint(r), r["evaluate_student"])
+    return ship(r["train"]["checkpoint"], r["evaluate_student"])
 
 
 def run_cli(args) -> dict:

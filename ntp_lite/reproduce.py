@@ -22,21 +22,13 @@ SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  #
 DATA = ("teacher_rollouts", "model_based_rollouts", "retarget_synthetic", "retarget_deepmimic", "retarget_video")
 # The two students (results key suffix -> datasets, TrainConfig overrides on the preset's):
 # * "" — the student: the kit's walking recipe, the one shipped as ``StudentPolicy.pretrained()``. Teacher data
-#   only, Gaussian noise (std 0.3, normalised) on the previous-action inputs while training, and closed-loop
-#   checkpoint selection (``keep_checkpoints``: the run keeps its weights at its last checkpoint steps, and the
-#   ``select`` stage chooses the ones that track best on validation commands, ``ntp_lite.selection``). DEPARTURES
-#   from the paper, labelled: the input noise is a kit regulariser (README, "Student": 1 / 245 protocol falls
-#   against 7 / 245 without it at training seed 0, 41 / 245 against 55 / 245 at seed 1), the selection a kit choice
-#   (README, "Checkpoint selection"), and the paper also trains on the action-free data;
-# * "_faithful" — the paper's recipe: every dataset, no input noise, the final weights. Trained and evaluated
-#   beside it so every run measures the departures against the faithful recipe.
-STUDENTS = {"": (("teacher_rollouts",), {"action_input_noise": 0.3, "keep_checkpoints": 4}), "_faithful": (DATA, {})}
-
-
-def student_checkpoint(results: dict, who: str = "") -> str:
-    """The weights a run evaluates as student ``who`` (a STUDENTS suffix): the selected ones when the recipe
-    selects, else the training run's final ones."""
-    return results.get(f"select{who}", results[f"train{who}"])["checkpoint"]
+#   only, and Gaussian noise (std 0.3, normalised) on the previous-action inputs while training. DEPARTURE from the
+#   paper, labelled: the input noise is a kit regulariser (README, "Student": 1 / 245 protocol falls against 7 / 245
+#   without it at training seed 0, 41 / 245 against 55 / 245 at seed 1), and the paper also trains on the
+#   action-free data;
+# * "_faithful" — the paper's recipe: every dataset, no input noise. Trained and evaluated beside it so every run
+#   measures the departure against the faithful recipe.
+STUDENTS = {"": (("teacher_rollouts",), {"action_input_noise": 0.3}), "_faithful": (DATA, {})}
 
 
 def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict], dict]]]:
@@ -44,8 +36,8 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
     folders, the student's evaluations the checkpoint) and runs one stage's ``run(cfg, out, …)`` with the preset's
     config, as ``python -m ntp_lite STAGE --preset P --seed S --out DIR`` does."""
     # the modules, by name: the package's top level exports functions of the same names (``train``, ``evaluate``)
-    evaluate, robot, rollouts, train, retarget, selection = (importlib.import_module(f"ntp_lite.{m}") for m in (
-        "evaluate", "robot", "rollouts", "train", "retarget.stage", "selection"))
+    evaluate, robot, rollouts, train, retarget = (importlib.import_module(f"ntp_lite.{m}") for m in (
+        "evaluate", "robot", "rollouts", "train", "retarget.stage"))
 
     ecfg = for_preset(evaluate.EvalConfig, preset)
     rcfg = for_preset(retarget.RetargetRunConfig, preset)
@@ -60,13 +52,9 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
         return lambda r: train.run(for_preset(train.TrainConfig, preset).replace(**overrides), out, seed=seed,
                                    data=[r[k]["dataset"] for k in data])
 
-    def selecting(who):  # the candidates the training run kept, and its final weights
-        return lambda r: selection.run(for_preset(selection.SelectConfig, preset), out, seed=seed, jobs=2,
-                                       checkpoints=[*r["train" + who]["kept"], r["train" + who]["checkpoint"]])
-
     def evaluation(who, scenario="protocol"):  # who: "teacher" or a STUDENTS suffix
         return lambda r: evaluate.run(ecfg, out, seed=seed, jobs=2, scenario=scenario,
-                                      policy="teacher" if who == "teacher" else student_checkpoint(r, who))
+                                      policy="teacher" if who == "teacher" else r["train" + who]["checkpoint"])
 
     return [
         ("robot", lambda r: robot.run(robot.RobotConfig.default(), out, seed=seed)),
@@ -74,10 +62,8 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
         ("model_based_rollouts", rollout("model_based")),
         *((f"retarget_{src}", retarget_run(src)) for src in ("synthetic", "deepmimic", "video")),
         ("evaluate_teacher", evaluation("teacher")),
-        *(stage for who, (data, overrides) in STUDENTS.items()  # each student's protocol numbers once it is trained
-          for stage in ((f"train{who}", training(data, overrides)),
-                        *([(f"select{who}", selecting(who))] if overrides.get("keep_checkpoints") else []),
-                        (f"evaluate_student{who}", evaluation(who)))),
+        *(stage for who, recipe in STUDENTS.items()  # each student's protocol numbers as soon as it is trained
+          for stage in ((f"train{who}", training(*recipe)), (f"evaluate_student{who}", evaluation(who)))),
         *((f"scenario_{sc}_{who or 'student'}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "")),
     ]
 
@@ -110,10 +96,8 @@ _ROWS = [
     ("train_faithful", "val_prediction_error", "faithful student: prediction error on held-out teacher episodes", "—"),
     ("evaluate_teacher", "tracking_error_mean", "teacher tracking error [m]", "RL teacher: worse than student"),
     ("evaluate_teacher", "fall_rate", "teacher fall rate (protocol)", "—"),
-    ("select", "step", "student: training step of the weights chosen on validation commands (a departure)", "—"),
-    ("select", "validation_tracking_error", "student: their validation tracking error [m]", "—"),
     ("evaluate_student", "tracking_error_mean", "student tracking error [m] (kit recipe: teacher data, "
-     "input-action noise 0.3, checkpoint selection — departures)", "0.299 (align, concat)"),
+     "input-action noise 0.3 — a departure)", "0.299 (align, concat)"),
     ("evaluate_student", "fall_rate", "student fall rate (protocol)", "—"),
     ("evaluate_student_faithful", "tracking_error_mean", "faithful student tracking error [m] (paper's recipe: "
      "all data, no input noise)", "0.299 (align, concat)"),

@@ -8,13 +8,20 @@ such weights apart; a closed-loop evaluation on commands of their own can.
 
 What. ``TrainConfig.keep_checkpoints`` keeps a run's weights at its last checkpoint steps beside the final ones;
 :func:`select` evaluates each candidate on ``episodes`` validation episodes of the paper's protocol and returns the
-one with the lowest mean tracking error (a fallen robot keeps accumulating error, so falls count in it; a tie goes
-to the later step). Validation commands are the protocol's distribution drawn with seed
+one that tracks best among those that fall in at most ``max_fall_rate`` of them (the kit's target, 2 %), or, when
+none does, the one that falls least (ties: the lower mean tracking error, then the later step). Falls come first
+because the mean tracking error alone barely sees them: a fallen robot keeps accumulating error, yet one run's
+final weights fell in 10 of 100 validation episodes at 0.41 m while its weights 250 steps earlier fell in none at
+0.64 m (walking 0.09 m/s too fast). Validation commands are the protocol's distribution drawn with seed
 ``VALIDATION_SEED + seed``, never the commands a protocol evaluation at seed 0 … 999,999 uses, so the protocol
 numbers of the chosen weights are measured on commands the choice did not see.
 
-A kit choice, not the paper's (which does not say how its checkpoint was chosen), labelled and opt-in: the
-default preset's shipped-student recipe selects (``ntp_lite.reproduce.STUDENTS``), the faithful student does not.
+Opt-in, and not in the main job's recipe (a kit tool; the paper does not say how its checkpoint was chosen): on
+the default preset it trades tracking for falls rather than finding weights that meet both of the kit's targets
+(README, "Checkpoint selection": at training seeds 1 and 2 the weights it chose fell in none of 100 validation
+episodes but tracked at 2.4-2.7x the teacher, where the final weights fell in 10 of them at 1.7-2.0x). Also a
+measuring instrument: every candidate's validation numbers, and each episode's achieved velocities in its
+evaluation folder, show how much weights a few hundred steps apart differ.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ _KEPT = re.compile(r"model_step(\d+)\.safetensors")
 @dataclass(frozen=True)
 class SelectConfig(Presets):
     episodes: int = param(100, ge=1, integer=True)  # validation episodes per candidate
+    max_fall_rate: float = param(0.02, ge=0, le=1)  # candidates falling more often are chosen only if all do
     eval: EvalConfig = field(default_factory=EvalConfig.default)  # episode length, command ranges, batching
 
     def _cross_checks(self) -> None:
@@ -88,7 +96,11 @@ def select(checkpoints, cfg: SelectConfig | None = None, out: str | Path = "runs
         rows.append({"checkpoint": str(ck), "step": step, "tracking_error_mean": m["tracking_error_mean"],
                      "tracking_error_ci95": m["tracking_error_ci95"], "falls": m["falls"],
                      "episodes": m["episodes"]})
-    best = min(rows, key=lambda r: (r["tracking_error_mean"], -(r["step"] or 0)))
+    def rank(r):  # within the fall limit: by tracking error; beyond it (all candidates): by falls first
+        over = r["falls"] > cfg.max_fall_rate * r["episodes"]
+        return over, r["falls"] if over else 0, r["tracking_error_mean"], -(r["step"] or 0)
+
+    best = min(rows, key=rank)
     return {"checkpoint": best["checkpoint"], "step": best["step"], "validation_seed": vseed,
             "validation_episodes": vcfg.episodes, "validation_tracking_error": best["tracking_error_mean"],
             "validation_falls": best["falls"], "candidates": rows}

@@ -88,7 +88,7 @@ class TrainConfig(Presets):
     action_input_noise: float = param(0.0, ge=0, le=5)
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
-    ckpt_interval: int = param(500, ge=1, integer=True)
+    ckpt_interval: int = param(250, ge=1, integer=True)  # also the spacing of the kept weights
     # also keep the weights of the last N checkpoints before the final one (every ``ckpt_interval`` steps) as
     # ``model_step<S>.safetensors``: the candidates of closed-loop checkpoint selection (``ntp_lite.selection``);
     # 0 = only the final weights. Keeping changes nothing in the optimisation (the same bytes at every step)

@@ -179,12 +179,6 @@ def test_ship_a_reproduce_run_from_its_results(tmp_path, normalizer, shipped_her
                                    "evaluate_student": measured}))
     out = shipped_here.ship_results(results)
     assert out["measured"] == measured and shipped_here.PRETRAINED_WEIGHTS.read_bytes() == Path(ckpt).read_bytes()
-    chosen = save_checkpoint(tmp_path / "kept", model, torch.optim.AdamW(model.parameters()), normalizer, cfg, 2,
-                             config_hash(cfg))
-    results.write_text(json.dumps({"train": {"checkpoint": str(ckpt)}, "select": {"checkpoint": str(chosen)},
-                                   "evaluate_student": measured}))  # a recipe that selects: its choice ships
-    assert shipped_here.ship_results(results)["measured"] == measured
-    assert shipped_here.PRETRAINED_WEIGHTS.read_bytes() == Path(chosen).read_bytes() != Path(ckpt).read_bytes()
     before = shipped_here.PRETRAINED_WEIGHTS.read_bytes()
     results.write_text(json.dumps({"train": {"checkpoint": str(ckpt)}}))  # stopped before its evaluation
     with pytest.raises(CheckpointError, match="results.json: field evaluate_student.tracking_error_mean"):

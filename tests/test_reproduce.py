@@ -18,13 +18,6 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
     kit, faithful = (load_checkpoint(results[k]["checkpoint"])[2] for k in ("train", "train_faithful"))
     assert kit["train_config"]["action_input_noise"] == 0.3 and faithful["train_config"]["action_input_noise"] == 0
     assert len(kit["data"]) == 1 < len(faithful["data"]) == len(reproduce.DATA)
-    # the student's weights are chosen among the run's kept ones and its final ones on validation commands
-    chosen = results["select"]
-    assert [c["checkpoint"] for c in chosen["candidates"]] == [*results["train"]["kept"],
-                                                               results["train"]["checkpoint"]]
-    assert len(results["train"]["kept"]) >= 1 and "select_faithful" not in results
-    assert results["evaluate_student"]["policy"] == chosen["checkpoint"] == reproduce.student_checkpoint(results)
-    assert results["evaluate_student_faithful"]["policy"] == results["train_faithful"]["checkpoint"]
     for key in ("evaluate_teacher", "evaluate_student", "evaluate_student_faithful"):
         lo, hi = results[key]["tracking_error_ci95"]
         assert lo <= results[key]["tracking_error_mean"] <= hi

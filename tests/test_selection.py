@@ -52,18 +52,24 @@ def test_selection_evaluates_each_candidate_on_validation_commands_and_keeps_the
     assert not np.isin(v[:, [0, 2]], p[:, [0, 2]]).any()
 
 
-def test_lowest_validation_error_wins_and_a_tie_goes_to_the_later_step(run_dir, tmp_path, monkeypatch):
-    errors = {}
+def test_the_best_tracker_within_the_fall_limit_wins_else_the_fewest_falls(run_dir, tmp_path, monkeypatch):
+    numbers = {}  # file name -> (tracking error, falls) out of 100 episodes
 
     def fake_run(cfg, out, *, seed, jobs, policy):
-        return {"tracking_error_mean": errors[Path(policy).name], "tracking_error_ci95": [0, 1], "falls": 0,
-                "episodes": cfg.episodes}
+        err, falls = numbers[Path(policy).name]
+        return {"tracking_error_mean": err, "tracking_error_ci95": [0, 1], "falls": falls, "episodes": 100}
 
     monkeypatch.setattr(evaluate, "run", fake_run)
-    errors.update({"model_step30.safetensors": 0.3, "model.safetensors": 0.5})
-    assert selection.select([run_dir], out=tmp_path)["step"] == 30
-    errors.update({"model_step30.safetensors": 0.5})
-    assert selection.select([run_dir], out=tmp_path)["step"] == 60
+
+    def chosen(kept, final):
+        numbers.update({"model_step30.safetensors": kept, "model.safetensors": final})
+        return selection.select([run_dir], out=tmp_path)["step"]
+
+    assert chosen((0.3, 0), (0.5, 0)) == 30  # both within 2 %: the lower tracking error
+    assert chosen((0.5, 2), (0.5, 0)) == 60  # a tie: the later step
+    assert chosen((0.64, 0), (0.41, 10)) == 30  # falls beyond the limit lose to a worse tracker that does not fall
+    assert chosen((0.3, 9), (0.9, 5)) == 60  # none within the limit: the fewest falls
+    assert chosen((0.3, 5), (0.9, 5)) == 30
 
 
 def test_bad_input_names_the_flag_or_the_file(run_dir, tmp_path):
