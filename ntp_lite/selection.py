@@ -19,7 +19,8 @@ numbers of the chosen weights are measured on commands the choice did not see.
 Opt-in, and not in the main job's recipe (a kit tool; the paper does not say how its checkpoint was chosen): on
 the default preset it trades tracking for falls rather than finding weights that meet both of the kit's targets
 (README, "Checkpoint selection": at training seeds 1 and 2 the weights it chose fell in none of 100 validation
-episodes but tracked at 2.4-2.7x the teacher, where the final weights fell in 10 of them at 1.7-2.0x). Also a
+episodes but tracked at 2.4-2.7x the teacher, where the final weights fell in 10 of them at 1.7-2.0x; on the
+protocol 3 and 1 / 245 falls at 2.3x and 2.1x, against 33 and 18 / 245 at 1.8x). Also a
 measuring instrument: every candidate's validation numbers, and each episode's achieved velocities in its
 evaluation folder, show how much weights a few hundred steps apart differ.
 """
@@ -96,6 +97,7 @@ def select(checkpoints, cfg: SelectConfig | None = None, out: str | Path = "runs
         rows.append({"checkpoint": str(ck), "step": step, "tracking_error_mean": m["tracking_error_mean"],
                      "tracking_error_ci95": m["tracking_error_ci95"], "falls": m["falls"],
                      "episodes": m["episodes"]})
+
     def rank(r):  # within the fall limit: by tracking error; beyond it (all candidates): by falls first
         over = r["falls"] > cfg.max_fall_rate * r["episodes"]
         return over, r["falls"] if over else 0, r["tracking_error_mean"], -(r["step"] or 0)

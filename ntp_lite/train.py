@@ -91,7 +91,7 @@ class TrainConfig(Presets):
     ckpt_interval: int = param(250, ge=1, integer=True)  # also the spacing of the kept weights
     # also keep the weights of the last N checkpoints before the final one (every ``ckpt_interval`` steps) as
     # ``model_step<S>.safetensors``: the candidates of closed-loop checkpoint selection (``ntp_lite.selection``);
-    # 0 = only the final weights. Keeping changes nothing in the optimisation (the same bytes at every step)
+    # 0 = only the final weights. Keeping changes nothing in the optimisation (the same weights at every step)
     keep_checkpoints: int = param(0, ge=0, integer=True)
 
     def kept_steps(self) -> list[int]:
