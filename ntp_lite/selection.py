@@ -30,15 +30,14 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, param, stage_dir, write_config_json
 from ntp_lite.evaluate import EvalConfig
+from ntp_lite.train import KEPT_NAME
 
 VALIDATION_SEED = 1_000_000  # validation commands: the protocol's distribution, seed VALIDATION_SEED + run seed
-_KEPT = re.compile(r"model_step(\d+)\.safetensors")
 
 
 @dataclass(frozen=True)
@@ -71,7 +70,7 @@ def candidates(paths) -> list[Path]:
             if not (p / "model.safetensors").is_file():
                 raise ConfigError(f"--checkpoints: {str(p)!r} is a folder without model.safetensors (not a "
                                   "training run)")
-            kept = sorted((int(m.group(1)), f) for f in p.iterdir() if (m := _KEPT.fullmatch(f.name)))
+            kept = sorted((int(m.group(1)), f) for f in p.iterdir() if (m := KEPT_NAME.fullmatch(f.name)))
             out += [f for _, f in kept] + [p / "model.safetensors"]
         else:
             raise ConfigError(f"--checkpoints: {str(p)!r} does not exist")

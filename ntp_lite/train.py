@@ -25,6 +25,7 @@ import io
 import json
 import math
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -320,8 +321,11 @@ def _write_log(path: Path, rows: list[dict]) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
+KEPT_NAME = re.compile(r"model_step(\d+)\.safetensors")  # the kept weights' file name; group 1 is the step
+
+
 def kept_checkpoint(workdir: Path, step: int) -> Path:
-    """Where a run keeps the weights of ``step`` (``TrainConfig.keep_checkpoints``)."""
+    """Where a run keeps the weights of ``step`` (``TrainConfig.keep_checkpoints``); its name matches KEPT_NAME."""
     return Path(workdir) / f"model_step{step}.safetensors"
 
 
