@@ -446,13 +446,13 @@ def teacher_factory():
 class StudentFactory:
     """Picklable factory that loads a student checkpoint in each worker."""
 
-    def __init__(self, checkpoint: str | Path):
-        self.checkpoint = str(checkpoint)
+    def __init__(self, checkpoint: str | Path, symmetric: bool = False):
+        self.checkpoint, self.symmetric = str(checkpoint), bool(symmetric)
 
     def __call__(self):
         from ntp_lite.policy import StudentPolicy
 
-        return StudentBatchPolicy(StudentPolicy.from_checkpoint(self.checkpoint))
+        return StudentBatchPolicy(StudentPolicy.from_checkpoint(self.checkpoint, symmetric=self.symmetric))
 
 
 def _parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, ...]:
@@ -479,6 +479,9 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--friction", type=float, default=None, metavar="MU", help="friction scenario: one μ")
     parser.add_argument("--payload", type=float, default=None, metavar="KG", help="payload scenario: one mass")
     parser.add_argument("--leg-scale", type=float, default=None, metavar="S", help="legs scenario: one scale")
+    parser.add_argument("--symmetric", action="store_true",
+                        help="student only, opt-in, not the paper's: run it mirror-symmetrised (StudentPolicy "
+                             "symmetric=True: the mean of its action and its mirror image's)")
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
 
 
@@ -506,10 +509,13 @@ def _scenario_options(args, cfg: EvalConfig) -> dict:
     return opts
 
 
-def policy_factory(policy: str | Path):
+def policy_factory(policy: str | Path, symmetric: bool = False):
     """``policy`` ("teacher", "pretrained" or a checkpoint) -> (picklable factory, name, id for the output folder).
-    A missing or corrupt checkpoint fails here, naming it, before any worker starts."""
+    A missing or corrupt checkpoint fails here, naming it, before any worker starts. ``symmetric``: the student
+    mirror-symmetrised (``StudentPolicy(symmetric=True)``)."""
     if str(policy) == "teacher":
+        if symmetric:
+            raise ConfigError("--symmetric: applies to a student policy, not to 'teacher'")
         return teacher_factory, "teacher", "teacher"
     import hashlib
 
@@ -525,22 +531,26 @@ def policy_factory(policy: str | Path):
         name = f"student-{ckpt.parent.name if ckpt.is_file() else ckpt.name}"
     load_checkpoint(ckpt)
     weights = ckpt if ckpt.is_file() else ckpt / "model.safetensors"
-    return StudentFactory(ckpt), name, hashlib.sha256(weights.read_bytes()).hexdigest()
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()
+    if symmetric:
+        return StudentFactory(ckpt, symmetric=True), name + "-symmetric", digest + ":symmetric"
+    return StudentFactory(ckpt), name, digest
 
 
 def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, policy: str | Path = "teacher",
-        scenario: str = "protocol", **options) -> dict:
+        scenario: str = "protocol", symmetric: bool = False, **options) -> dict:
     """The ``evaluate`` stage: one scenario for one policy ("teacher", "pretrained" or a checkpoint), written under
     ``out/eval/<policy>-<scenario>-<hash of cfg, scenario, options, seed, policy weights>/``: ``episodes.csv`` (one
     row per episode; gait numbers for ``gait``), ``metrics.json`` and, for the protocol, ``errors.npz``. Returns the
     CLI's metrics; an evaluation already in its folder is returned as it is (``"reused": True``)."""
-    factory, name, policy_id = policy_factory(policy)
+    factory, name, policy_id = policy_factory(policy, symmetric)
     folder = stage_dir(out, "evaluate", f"{name}-{scenario}", cfg, scenario, options, seed, policy_id)
     if (folder / "metrics.json").is_file():  # this exact evaluation is done: a rerun is free
         return {**json.loads((folder / "metrics.json").read_text()), "reused": True}
     res = evaluate(factory, cfg, seed=seed, jobs=jobs, scenario=scenario, **options)
     folder.mkdir(parents=True, exist_ok=True)
-    metrics = {**res.summary(cfg.bootstrap, seed), "policy": str(policy), "scenario": scenario}
+    metrics = {**res.summary(cfg.bootstrap, seed), "policy": str(policy), "scenario": scenario,
+               **({"symmetric": True} if symmetric else {})}
     if scenario == "protocol":
         np.savez(folder / "errors.npz", commands=res.commands, errors=res.errors, fell=res.fell)
         metrics["errors"] = str(folder / "errors.npz")
@@ -564,4 +574,5 @@ def run_cli(args) -> dict:
             raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
         cfg = dataclasses.replace(cfg, **{"episodes" if args.scenario == "protocol" else "repeats": args.episodes})
     options = _scenario_options(args, cfg)
-    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, policy=args.policy, scenario=args.scenario, **options)
+    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, policy=args.policy, scenario=args.scenario,
+               symmetric=args.symmetric, **options)

@@ -79,6 +79,38 @@ def field(obs: np.ndarray, name: str) -> np.ndarray:
     return np.asarray(obs)[..., OBS_FIELDS[name]]
 
 
+# --- left-right mirror symmetry --------------------------------------------------------------------------------
+# The robot is its own mirror image in the sagittal plane (y = 0): every right joint is its left twin's mirror,
+# with the opposite sign (the axes are mirrored, so the stand keyframe has q_right = -q_left for all 20 joints).
+# Mirroring a state or an action therefore swaps the twins and negates both; commands, gyro and gravity map as a
+# vector (vx, vy, ·) -> (vx, -vy, ·) and a rotation rate (wx, wy, wz) -> (-wx, wy, -wz) do.
+# ``tests/test_layout.py`` checks it on the compiled model and in the physics.
+_TWIN = [JOINT_NAMES.index(j.replace("left_", "right_") if j.startswith("left_") else j.replace("right_", "left_"))
+         for j in JOINT_NAMES]
+_JOINT_SLOTS = (OBS_FIELDS["joint_pos"].start, OBS_FIELDS["joint_vel"].start)
+#: ``mirror_obs(o) = o[..., OBS_MIRROR_INDEX] * OBS_MIRROR_SIGN``; ``mirror_action(a) = -a[..., ACTION_MIRROR_INDEX]``
+ACTION_MIRROR_INDEX = np.array(_TWIN)
+OBS_MIRROR_INDEX = np.concatenate([np.arange(9), *(s0 + ACTION_MIRROR_INDEX for s0 in _JOINT_SLOTS)])
+OBS_MIRROR_SIGN = np.concatenate([[1, -1, -1], [-1, 1, -1], [1, -1, 1], -np.ones(2 * ACTION_DIM)]).astype(np.float32)
+
+
+def mirror_obs(obs):
+    """The left-right mirror image of observations (..., 49): numpy arrays or torch tensors."""
+    sign = OBS_MIRROR_SIGN if isinstance(obs, np.ndarray) else _as_tensor(OBS_MIRROR_SIGN, obs)
+    return obs[..., OBS_MIRROR_INDEX] * sign
+
+
+def mirror_action(action):
+    """The left-right mirror image of actions (..., 20) [rad]: the twins swapped and negated."""
+    return -action[..., ACTION_MIRROR_INDEX]
+
+
+def _as_tensor(x: np.ndarray, like):
+    import torch
+
+    return torch.as_tensor(x, dtype=like.dtype, device=like.device)
+
+
 def make_observation(command, gyro, gravity, joint_pos, joint_vel) -> np.ndarray:
     """Pack the observation from its fields; every argument may carry leading batch/time dims. float32 (..., 49)."""
     return np.concatenate([np.asarray(a, np.float64) for a in (command, gyro, gravity, joint_pos, joint_vel)],

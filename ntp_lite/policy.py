@@ -40,6 +40,7 @@ import torch
 from ntp_lite.checkpoint import FORMAT as CHECKPOINT_FORMAT
 from ntp_lite.checkpoint import CheckpointError, load_checkpoint
 from ntp_lite.config import ConfigError
+from ntp_lite.layout import mirror_action, mirror_obs
 from ntp_lite.model import KVCache, ModelConfig, ModelError, NTPTransformer
 from ntp_lite.tokens import Normalizer
 
@@ -53,10 +54,17 @@ class StudentPolicy:
 
     The weights are snapshotted (contiguous inference copies) at every :meth:`reset`. At batch 1 a step is bound
     by per-operation overhead, and runs fastest with ``torch.set_num_threads(1)`` (the caller's choice).
+
+    ``symmetric=True`` (opt-in; a DEPARTURE from the paper, which runs the model as it is): the policy runs the
+    model on each episode and on its left-right mirror image (``ntp_lite.layout.mirror_obs``) as a second stream
+    and executes the mean of the action and the mirrored mirror-stream action; both streams are fed that executed
+    action (the mirror stream its mirror image), so the mirror stream's context is exactly the mirror of the real
+    one. The policy is then mirror-equivariant by construction, ``act(M o) = M act(o)``: a bias that breaks the
+    symmetry (a sideways drift, a yaw-rate offset on a straight command) cancels. Twice the model compute.
     """
 
     def __init__(self, model: NTPTransformer, normalizer: Normalizer, device="cpu", stride: int = 1,
-                 cache: bool = True):
+                 cache: bool = True, symmetric: bool = False):
         self.model = model.to(device).eval()
         self.cfg: ModelConfig = model.cfg
         self.normalizer = normalizer
@@ -65,29 +73,31 @@ class StudentPolicy:
         self.capacity = self.cfg.context - (1 if self.speculative else 0)  # real steps the window can hold
         if not 1 <= stride <= self.capacity:
             raise ModelError(f"policy stride: expected 1 <= stride <= {self.capacity}, got {stride}")
-        self.stride, self.use_cache = stride, cache
+        self.stride, self.use_cache, self.symmetric = stride, cache, bool(symmetric)
+        self._copies = 2 if self.symmetric else 1  # streams per env: itself (and its mirror image)
         f = lambda a: torch.as_tensor(a, device=self.device)  # noqa: E731
         self._o_mean, self._o_std = f(normalizer.obs_mean), f(normalizer.obs_std)
         self._a_mean, self._a_std = f(normalizer.act_mean), f(normalizer.act_std)
         self.n_envs = 0
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device="cpu", stride: int = 1, cache: bool = True) -> StudentPolicy:
+    def from_checkpoint(cls, path: str | Path, device="cpu", stride: int = 1, cache: bool = True,
+                        symmetric: bool = False) -> StudentPolicy:
         model, normalizer, _ = load_checkpoint(path, device)
-        return cls(model, normalizer, device=device, stride=stride, cache=cache)
+        return cls(model, normalizer, device=device, stride=stride, cache=cache, symmetric=symmetric)
 
     @classmethod
-    def pretrained(cls, device="cpu", stride: int = 1, cache: bool = True) -> StudentPolicy:
+    def pretrained(cls, device="cpu", stride: int = 1, cache: bool = True, symmetric: bool = False) -> StudentPolicy:
         """The default student shipped inside the package (``data_cards/model_card.md``, "Shipped weights")."""
-        return cls.from_checkpoint(pretrained_path(), device=device, stride=stride, cache=cache)
+        return cls.from_checkpoint(pretrained_path(), device=device, stride=stride, cache=cache, symmetric=symmetric)
 
 
     # --- episode bookkeeping ----------------------------------------------------------------------------------
     @torch.inference_mode()
     def reset(self, n_envs: int) -> None:
         """Start ``n_envs`` fresh episodes."""
-        cfg, B, dev, tps = self.cfg, int(n_envs), self.device, self.cfg.tokens_per_step
-        self.n_envs = B
+        self.n_envs = int(n_envs)
+        cfg, B, dev, tps = self.cfg, self.n_envs * self._copies, self.device, self.cfg.tokens_per_step
         self.start = np.zeros(B, np.int64)  # first slot of each env's window (host-side bookkeeping)
         self.n_slots = 0  # slots filled (shared by all envs)
         self.last_action = torch.zeros(B, cfg.action_dim, device=dev)  # normalised a_{t-1}
@@ -112,7 +122,7 @@ class StudentPolicy:
 
     def reset_envs(self, mask) -> None:
         """Start new episodes in the envs where ``mask`` (B,) is true; the others carry on."""
-        mask = np.asarray(mask, dtype=bool)
+        mask = np.tile(np.asarray(mask, dtype=bool), self._copies)
         self.start = np.where(mask, self.n_slots, self.start)
         m = torch.as_tensor(mask, device=self.device)
         self.last_has = self.last_has & ~m
@@ -122,7 +132,7 @@ class StudentPolicy:
     @property
     def window_len(self) -> np.ndarray:
         """Steps each env's current window holds (after the last ``act``)."""
-        return np.maximum(self.n_slots - self.start, 0)
+        return np.maximum(self.n_slots - self.start[:self.n_envs], 0)
 
     # --- stepping ---------------------------------------------------------------------------------------------
     @torch.inference_mode()
@@ -134,6 +144,8 @@ class StudentPolicy:
             raise ModelError(f"policy.act: expected obs of shape ({self.n_envs}, {self.cfg.obs_dim}), "
                              f"got {obs.shape}")
         o = torch.from_numpy(obs).to(self.device)
+        if self.symmetric:
+            o = torch.cat([o, mirror_obs(o)])
         if self.n_slots == self.capacity:  # window full: advance by `stride` steps
             keep, s = self.capacity - self.stride, self.stride
             bufs = (self.emb,) if self.cache is not None else (self.obs, self.prev_action, self.prev_has)
@@ -145,10 +157,15 @@ class StudentPolicy:
             if self.cache is not None:
                 self.cache.length = 0
         a = self._cached_action(o) if self.cache is not None else self._recompute_action(o)
-        self.last_action = a
         if not self._all_have:  # every env now has a previous action
             self.last_has, self._all_have = torch.ones_like(self.last_has), True
-        return torch.addcmul(self._a_mean, a, self._a_std).cpu().numpy()
+        action = torch.addcmul(self._a_mean, a, self._a_std)
+        if self.symmetric:  # execute the mean of the two streams; each is fed the executed action (or its mirror)
+            B = self.n_envs
+            action = 0.5 * (action[:B] + mirror_action(action[B:]))
+            a = (torch.cat([action, mirror_action(action)]) - self._a_mean) / self._a_std
+        self.last_action = a
+        return action.cpu().numpy()
 
     def _token_valid(self, n: int) -> torch.Tensor:
         """(B, n * tokens_per_step) bool: which tokens of the first ``n`` slots are real (not padding)."""
@@ -232,6 +249,8 @@ def open_loop_errors(policy: StudentPolicy, obs: np.ndarray, actions: np.ndarray
         err[t] = float(np.sqrt(np.mean((a - actions[t]) ** 2)))
         if feed == "recorded":
             rec = torch.as_tensor(actions[t:t + 1], device=policy.device)
+            if policy.symmetric:
+                rec = torch.cat([rec, mirror_action(rec)])
             policy.last_action = (rec - policy._a_mean) / policy._a_std
     return err
 

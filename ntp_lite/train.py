@@ -87,6 +87,11 @@ class TrainConfig(Presets):
     # std (normalised units) of Gaussian noise on the previous-action inputs ā_t during training (0 = off): the
     # student then cannot just copy its last action, and sees contexts like the imperfect ones it makes itself
     action_input_noise: float = param(0.0, ge=0, le=5)
+    # add the left-right mirror image of every training episode (``ntp_lite.layout.mirror_obs``; opt-in, not in
+    # the paper): the teacher always takes its first step with the right foot, so only with these does a
+    # mirror-symmetrised policy (``StudentPolicy(symmetric=True)``) see starts it was trained on. Validation
+    # episodes stay as recorded
+    mirror_augment: bool = False
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
     ckpt_interval: int = param(250, ge=1, integer=True)  # also the spacing of the kept weights
@@ -186,6 +191,14 @@ def _check_dims(datasets, mcfg: ModelConfig) -> None:
                 if arr.shape[-1] != want:
                     raise TrainError(f"{ds.root}: episode {i}: field {name!r} has {arr.shape[-1]} values per "
                                      f"frame, the model expects {want}")
+
+
+def mirror_episode(e):
+    """An episode's left-right mirror image (the same task; meta gains ``"mirrored": True``)."""
+    from ntp_lite.layout import mirror_action, mirror_obs
+
+    action = np.where(e.has_action[:, None], mirror_action(e.action), 0.0).astype(np.float32)
+    return e._replace(obs=mirror_obs(e.obs).astype(np.float32), action=action, meta={**e.meta, "mirrored": True})
 
 
 def split_episodes(datasets, cfg: TrainConfig) -> tuple[list, list, str]:
@@ -360,6 +373,8 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     if not any(bool(np.any(e.has_action)) for e in train_eps):
         raise TrainError(f"{[str(d.root) for d in datasets]}: field 'has_action': no training episode has "
                          f"actions; the model needs at least one complete (teacher) episode")
+    if cfg.mirror_augment:
+        train_eps = train_eps + [mirror_episode(e) for e in train_eps]
     normalizer = Normalizer.from_episodes(train_eps)
     win = EpisodeWindows(train_eps, mcfg, normalizer)
     complete_eps = [e for e in train_eps if bool(np.any(e.has_action))]
@@ -565,6 +580,8 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--alignment", default=None, help="aligned | nonaligned")
     parser.add_argument("--loss", default=None, help="state_action | action_only")
     parser.add_argument("--staged", action="store_true", help="pre-train on observations, then fine-tune")
+    parser.add_argument("--mirror-augment", action="store_true",
+                        help="also train on each episode's left-right mirror image (opt-in, not the paper's)")
     parser.add_argument("--action-input-noise", type=float, default=None, metavar="STD",
                         help="Gaussian noise (normalised units) on the previous-action inputs while training")
     parser.add_argument("--keep-checkpoints", type=int, default=None, metavar="N",
@@ -593,6 +610,8 @@ def config_from_args(args) -> TrainConfig:
                if v is not None}
     if args.staged:
         changes["staged"] = True
+    if args.mirror_augment:
+        changes["mirror_augment"] = True
     if "steps" in changes:  # keep evaluation and checkpoints inside a shortened run
         n = changes["steps"]
         changes.update(eval_interval=min(cfg.eval_interval, n), ckpt_interval=min(cfg.ckpt_interval, n),

@@ -207,7 +207,8 @@ def test_cli_scenario_prints_cells_and_writes_the_table(tmp_path, capsys):
                                          (["--scenario", "friction", "--friction", "-1"], "--friction"),
                                          (["--scenario", "legs", "--leg-scale", "2"], "--leg-scale"),
                                          (["--scenario", "command", "--command", "1,2"], "--command"),
-                                         (["--episodes", "0"], "--episodes")])
+                                         (["--episodes", "0"], "--episodes"),
+                                         (["--symmetric"], "--symmetric")])
 def test_bad_scenario_flags_name_the_flag(tmp_path, argv, named):
     with pytest.raises(ConfigError, match=named):
         cli.main(["evaluate", "--preset", "tiny", "--policy", "teacher", *argv, "--out", str(tmp_path)])

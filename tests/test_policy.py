@@ -246,3 +246,24 @@ def test_open_loop_errors_feed_own_or_recorded_actions(normalizer):
         assert rec[t] == pytest.approx(float(np.sqrt(np.mean((a - ep.action[t]) ** 2))), abs=1e-5)
     with pytest.raises(ModelError, match="feed"):
         open_loop_errors(policy, ep.obs, ep.action, "teacher")
+
+
+@pytest.mark.parametrize("cache", [True, False])
+def test_symmetric_policy_is_mirror_equivariant(normalizer, cache):
+    from ntp_lite.layout import mirror_action, mirror_obs
+
+    model = _model()
+    real, mirrored = (StudentPolicy(model, normalizer, cache=cache, symmetric=True) for _ in range(2))
+    plain = StudentPolicy(model, normalizer, cache=cache)
+    for p in (real, mirrored, plain):
+        p.reset(2)
+    differs = False
+    for t, obs in enumerate(_obs_stream(model.cfg.context + 6, 2)):
+        if t == 7:
+            for p in (real, mirrored):
+                p.reset_envs([True, False])
+        a, b = real.act(obs), mirrored.act(mirror_obs(obs))
+        np.testing.assert_allclose(b, mirror_action(a), atol=1e-6)  # act(M o) = M act(o), by construction
+        assert a.shape == (2, 20) and real.window_len.shape == (2,)
+        differs |= bool(np.abs(plain.act(obs) - a).max() > 1e-4)
+    assert differs  # the tiny random model is far from symmetric: symmetrising changes its actions

@@ -142,6 +142,21 @@ def test_action_input_noise_changes_training_reproducibly_and_is_recorded(tmp_pa
         cfg.replace(action_input_noise=-1.0)
 
 
+def test_mirror_augment_adds_each_training_episodes_mirror_image(tmp_path, data):
+    from ntp_lite.train import mirror_episode
+
+    ep = open_dataset(data).episodes[0]
+    twice = mirror_episode(mirror_episode(ep))
+    np.testing.assert_array_equal(twice.obs, ep.obs)
+    np.testing.assert_array_equal(twice.action, ep.action)
+    cfg = TrainConfig.tiny().replace(steps=6)
+    a = train(cfg.replace(mirror_augment=True), [data], tmp_path / "m", progress=False)
+    plain = train(cfg, [data], tmp_path / "p", progress=False)
+    assert Path(a.checkpoint).read_bytes() != Path(plain.checkpoint).read_bytes()
+    _, _, meta = load_checkpoint(a.checkpoint)
+    assert meta["train_config"]["mirror_augment"] is True
+
+
 def test_staged_training_pretrains_on_observations_then_fine_tunes(tmp_path, data):
     cfg = TrainConfig.tiny().replace(steps=20, staged=True, pretrain_fraction=0.5, log_interval=5)
     assert stage_bounds(cfg) == [("pretrain", 0, 10), ("finetune", 10, 20)]
