@@ -59,8 +59,11 @@ class StudentPolicy:
     model on each episode and on its left-right mirror image (``ntp_lite.layout.mirror_obs``) as a second stream
     and executes the mean of the action and the mirrored mirror-stream action; both streams are fed that executed
     action (the mirror stream its mirror image), so the mirror stream's context is exactly the mirror of the real
-    one. The policy is then mirror-equivariant by construction, ``act(M o) = M act(o)``: a bias that breaks the
-    symmetry (a sideways drift, a yaw-rate offset on a straight command) cancels. Twice the model compute.
+    one. What the two streams disagree on cancels: a bias that breaks the symmetry (a sideways drift, a yaw-rate
+    offset on a straight command). Twice the model compute. An equivariant policy cannot choose which foot steps
+    first from a standing (symmetric) pose, and the mean of "left first" and "right first" falls (measured: 138 of
+    245 protocol episodes for a mirror-trained student), so for the first K steps of an episode, until its window
+    is full and the gait under way, it executes the model's own action and feeds the mirror stream its image.
     """
 
     def __init__(self, model: NTPTransformer, normalizer: Normalizer, device="cpu", stride: int = 1,
@@ -98,6 +101,7 @@ class StudentPolicy:
         """Start ``n_envs`` fresh episodes."""
         self.n_envs = int(n_envs)
         cfg, B, dev, tps = self.cfg, self.n_envs * self._copies, self.device, self.cfg.tokens_per_step
+        self.steps = np.zeros(self.n_envs, np.int64)  # steps since each env's episode started
         self.start = np.zeros(B, np.int64)  # first slot of each env's window (host-side bookkeeping)
         self.n_slots = 0  # slots filled (shared by all envs)
         self.last_action = torch.zeros(B, cfg.action_dim, device=dev)  # normalised a_{t-1}
@@ -122,6 +126,7 @@ class StudentPolicy:
 
     def reset_envs(self, mask) -> None:
         """Start new episodes in the envs where ``mask`` (B,) is true; the others carry on."""
+        self.steps = np.where(np.asarray(mask, dtype=bool), 0, self.steps)
         mask = np.tile(np.asarray(mask, dtype=bool), self._copies)
         self.start = np.where(mask, self.n_slots, self.start)
         m = torch.as_tensor(mask, device=self.device)
@@ -162,8 +167,10 @@ class StudentPolicy:
         action = torch.addcmul(self._a_mean, a, self._a_std)
         if self.symmetric:  # execute the mean of the two streams; each is fed the executed action (or its mirror)
             B = self.n_envs
-            action = 0.5 * (action[:B] + mirror_action(action[B:]))
+            full = torch.as_tensor(self.steps >= self.capacity, device=self.device)[:, None]
+            action = torch.where(full, 0.5 * (action[:B] + mirror_action(action[B:])), action[:B])
             a = (torch.cat([action, mirror_action(action)]) - self._a_mean) / self._a_std
+        self.steps += 1
         self.last_action = a
         return action.cpu().numpy()
 

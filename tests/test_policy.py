@@ -249,21 +249,23 @@ def test_open_loop_errors_feed_own_or_recorded_actions(normalizer):
 
 
 @pytest.mark.parametrize("cache", [True, False])
-def test_symmetric_policy_is_mirror_equivariant(normalizer, cache):
+def test_symmetric_policy_executes_the_mean_of_the_model_and_its_mirror_image(normalizer, cache):
     from ntp_lite.layout import mirror_action, mirror_obs
 
     model = _model()
-    real, mirrored = (StudentPolicy(model, normalizer, cache=cache, symmetric=True) for _ in range(2))
-    plain = StudentPolicy(model, normalizer, cache=cache)
-    for p in (real, mirrored, plain):
+    sym = StudentPolicy(model, normalizer, cache=cache, symmetric=True)
+    real, mirror = (StudentPolicy(model, normalizer, cache=cache) for _ in range(2))  # the two streams, by hand
+    for p in (sym, real, mirror):
         p.reset(2)
-    differs = False
-    for t, obs in enumerate(_obs_stream(model.cfg.context + 6, 2)):
-        if t == 7:
-            for p in (real, mirrored):
-                p.reset_envs([True, False])
-        a, b = real.act(obs), mirrored.act(mirror_obs(obs))
-        np.testing.assert_allclose(b, mirror_action(a), atol=1e-6)  # act(M o) = M act(o), by construction
-        assert a.shape == (2, 20) and real.window_len.shape == (2,)
-        differs |= bool(np.abs(plain.act(obs) - a).max() > 1e-4)
+    K, differs = model.cfg.context, False
+    for t, obs in enumerate(_obs_stream(K + 8, 2)):
+        a, r, m = sym.act(obs), real.act(obs), mirror.act(mirror_obs(obs))
+        want = r if t < K else 0.5 * (r + mirror_action(m))  # the model's own action until its window is full
+        np.testing.assert_allclose(a, want, atol=1e-6)
+        differs |= bool(t >= K and np.abs(a - r).max() > 1e-4)
+        for p, executed in ((real, a), (mirror, mirror_action(a))):  # both streams are fed the executed action
+            p.last_action = (torch.as_tensor(executed) - p._a_mean) / p._a_std
+        assert a.shape == (2, 20) and sym.window_len.shape == (2,)
     assert differs  # the tiny random model is far from symmetric: symmetrising changes its actions
+    sym.reset_envs([True, False])
+    assert sym.steps.tolist() == [0, K + 8]
