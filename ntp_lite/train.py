@@ -88,9 +88,9 @@ class TrainConfig(Presets):
     # student then cannot just copy its last action, and sees contexts like the imperfect ones it makes itself
     action_input_noise: float = param(0.0, ge=0, le=5)
     # add the left-right mirror image of every training episode (``ntp_lite.layout.mirror_obs``; opt-in, not in
-    # the paper): the teacher always takes its first step with the right foot, so only with these does a
-    # mirror-symmetrised policy (``StudentPolicy(symmetric=True)``) see starts it was trained on. Validation
-    # episodes stay as recorded
+    # the paper): the teacher always takes its first step with the right foot, and a mirror-symmetrised policy
+    # (``StudentPolicy(symmetric=True)``) runs the model on mirrored contexts too (README, "Mirror symmetry").
+    # Validation episodes stay as recorded
     mirror_augment: bool = False
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
