@@ -532,9 +532,8 @@ def policy_factory(policy: str | Path, symmetric: bool = False):
     load_checkpoint(ckpt)
     weights = ckpt if ckpt.is_file() else ckpt / "model.safetensors"
     digest = hashlib.sha256(weights.read_bytes()).hexdigest()
-    if symmetric:
-        return StudentFactory(ckpt, symmetric=True), name + "-symmetric", digest + ":symmetric"
-    return StudentFactory(ckpt), name, digest
+    suffix = ("-symmetric", ":symmetric") if symmetric else ("", "")
+    return StudentFactory(ckpt, symmetric), name + suffix[0], digest + suffix[1]
 
 
 def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, policy: str | Path = "teacher",

@@ -96,19 +96,13 @@ OBS_MIRROR_SIGN = np.concatenate([[1, -1, -1], [-1, 1, -1], [1, -1, 1], -np.ones
 
 def mirror_obs(obs):
     """The left-right mirror image of observations (..., 49): numpy arrays or torch tensors."""
-    sign = OBS_MIRROR_SIGN if isinstance(obs, np.ndarray) else _as_tensor(OBS_MIRROR_SIGN, obs)
+    sign = OBS_MIRROR_SIGN if isinstance(obs, np.ndarray) else obs.new_tensor(OBS_MIRROR_SIGN)
     return obs[..., OBS_MIRROR_INDEX] * sign
 
 
 def mirror_action(action):
     """The left-right mirror image of actions (..., 20) [rad]: the twins swapped and negated."""
     return -action[..., ACTION_MIRROR_INDEX]
-
-
-def _as_tensor(x: np.ndarray, like):
-    import torch
-
-    return torch.as_tensor(x, dtype=like.dtype, device=like.device)
 
 
 def make_observation(command, gyro, gravity, joint_pos, joint_vel) -> np.ndarray:

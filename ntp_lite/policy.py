@@ -126,8 +126,9 @@ class StudentPolicy:
 
     def reset_envs(self, mask) -> None:
         """Start new episodes in the envs where ``mask`` (B,) is true; the others carry on."""
-        self.steps = np.where(np.asarray(mask, dtype=bool), 0, self.steps)
-        mask = np.tile(np.asarray(mask, dtype=bool), self._copies)
+        mask = np.asarray(mask, dtype=bool)
+        self.steps = np.where(mask, 0, self.steps)
+        mask = np.tile(mask, self._copies)  # the mirror streams start with their envs
         self.start = np.where(mask, self.n_slots, self.start)
         m = torch.as_tensor(mask, device=self.device)
         self.last_has = self.last_has & ~m

@@ -48,6 +48,7 @@ from ntp_lite.config import (
     to_dict,
     write_config_json,
 )
+from ntp_lite.layout import mirror_action, mirror_obs
 from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
 
@@ -195,8 +196,6 @@ def _check_dims(datasets, mcfg: ModelConfig) -> None:
 
 def mirror_episode(e):
     """An episode's left-right mirror image (the same task; meta gains ``"mirrored": True``)."""
-    from ntp_lite.layout import mirror_action, mirror_obs
-
     action = np.where(e.has_action[:, None], mirror_action(e.action), 0.0).astype(np.float32)
     return e._replace(obs=mirror_obs(e.obs).astype(np.float32), action=action, meta={**e.meta, "mirrored": True})
 
