@@ -81,6 +81,8 @@ class BatchPolicy(Protocol):
 
     def act(self, envs: list[DigitEnv], obs: np.ndarray) -> np.ndarray: ...
 
+    def keep(self, mask: np.ndarray) -> None: ...  # act for the envs where mask is true from now on, in order
+
 
 class TeacherPolicy:
     """The teacher as a batch policy (one controller per env; privileged state from each env)."""
@@ -96,6 +98,9 @@ class TeacherPolicy:
     def act(self, envs, obs):
         return np.stack([t.act(e.data, e.command)[0] for t, e in zip(self.teachers, envs, strict=True)])
 
+    def keep(self, mask):
+        self.teachers = [t for t, k in zip(self.teachers, mask, strict=True) if k]
+
 
 class StudentBatchPolicy:
     """Adapter for ``ntp_lite.policy.StudentPolicy`` (observation in, 20 targets out, batched)."""
@@ -108,6 +113,9 @@ class StudentBatchPolicy:
 
     def act(self, envs, obs):
         return self.student.act(np.asarray(obs, np.float32))
+
+    def keep(self, mask):
+        self.student.keep(mask)
 
 
 def sample_commands(cfg: EvalConfig, seed: int) -> np.ndarray:
@@ -310,8 +318,27 @@ def _world(env_cfg: EnvConfig, friction: float, payload: float, leg_scale: float
     return model
 
 
+# A policy's batch never shrinks below this many rows: a student's actions for an env are then bit for bit those
+# it gets in a full batch (PyTorch's CPU matrix products round differently for 1 or 2 rows; measured on 3 to 35).
+MIN_POLICY_BATCH = 4
+
+
+def _live_rows(live: np.ndarray) -> np.ndarray:
+    """Which of the policy's rows to keep once some episodes ended: the live ones, and the first ended ones as
+    padding up to ``MIN_POLICY_BATCH`` (their actions are not used)."""
+    keep = live.copy()
+    for i in np.flatnonzero(~live)[:max(0, min(MIN_POLICY_BATCH, len(live)) - int(live.sum()))]:
+        keep[i] = True
+    return keep
+
+
 def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, start_jitter: float = 0.0) -> dict:
-    """Roll out one batch of cases of one group (same friction, payload, legs) in lockstep under ``policy``."""
+    """Roll out one batch of cases of one group (same friction, payload, legs) in lockstep under ``policy``.
+
+    An episode that ends (a fall) leaves the policy's batch (``policy.keep``), so a student computes only for the
+    robots still walking, and the batch stops when every episode has ended; an ended episode's record holds its
+    last state. The episodes do not change: a student's 70 protocol episodes that all fell came out bit for bit as
+    when every robot stayed in the batch to the end, in 0.45× the time (one-off check, ``--episodes 70``)."""
     first = cases.iloc[0]
     model = _world(env_cfg, first["friction"], first["payload"], first["leg_scale"])
     envs = [DigitEnv(env_cfg, model=model) for _ in range(len(cases))]
@@ -333,17 +360,33 @@ def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, star
     push_k = [int(round(t / env_cfg.control_dt)) if np.isfinite(t) else -1 for t in cases["push_time"]]
     push_f = cases[["push_fx", "push_fy"]].to_numpy()
     idx = envs[0].idx
+    rows = np.arange(B)  # the envs the policy acts for: the live ones (padded to MIN_POLICY_BATCH)
     for k in range(T):
-        actions = policy.act(envs, obs)
-        for b, e in enumerate(envs):
-            if alive[b]:
+        if not alive.any():  # every episode ended: the rest of the record repeats the last tick
+            for rec in (xy, yaw, qj, dqj, feet, contact):
+                rec[:, k:] = rec[:, k - 1:k]
+            break
+        actions = policy.act([envs[b] for b in rows], obs[rows])
+        stepped = alive.copy()
+        for a, b in zip(actions, rows, strict=True):
+            if stepped[b]:
+                e = envs[b]
                 if k == push_k[b]:
                     e.push(push_f[b], float(cases["push_duration"].iloc[b]))
-                o, _, term, _, info = e.step(actions[b])
+                o, _, term, _, info = e.step(a)
                 obs[b] = o
                 if term:
                     alive[b] = False
                     fall_time[b] = info["time"]
+        keep = _live_rows(alive[rows])
+        if alive.any() and not keep.all():
+            policy.keep(keep)
+            rows = rows[keep]
+        for b, e in enumerate(envs):
+            if not stepped[b]:  # an ended episode's record holds its last state
+                for rec in (xy, yaw, qj, dqj, feet, contact):
+                    rec[b, k] = rec[b, k - 1]
+                continue
             d = e.data
             xy[b, k] = d.qpos[0:2]
             yaw[b, k] = yaw_of(d.qpos[3:7])

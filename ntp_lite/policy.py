@@ -135,6 +135,24 @@ class StudentPolicy:
         self._all_have = self._all_have and not mask.any()
         self.last_action = torch.where(m[:, None], torch.zeros_like(self.last_action), self.last_action)
 
+    def keep(self, mask) -> None:
+        """Go on with only the envs where ``mask`` (n_envs,) is true (the others' episodes ended): later
+        :meth:`act` calls take the kept envs' observations, in their order. Each kept env's window, cache and last
+        action move with it."""
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (self.n_envs,):
+            raise ModelError(f"policy.keep: expected a mask of shape ({self.n_envs},), got {mask.shape}")
+        rows = np.tile(mask, self._copies)  # the mirror streams go with their envs
+        r = torch.as_tensor(rows, device=self.device)
+        self.n_envs = int(mask.sum())
+        self.steps, self.start = self.steps[mask], self.start[rows]
+        self.last_action, self.last_has, self._ones = self.last_action[r], self.last_has[r], self._ones[r]
+        if self.cache is not None:
+            self.emb = self.emb[r]
+            self.cache.k, self.cache.v = [k[r] for k in self.cache.k], [v[r] for v in self.cache.v]
+        else:
+            self.obs, self.prev_action, self.prev_has = self.obs[r], self.prev_action[r], self.prev_has[r]
+
     @property
     def window_len(self) -> np.ndarray:
         """Steps each env's current window holds (after the last ``act``)."""

@@ -175,6 +175,41 @@ def test_cases_of_several_worlds_come_back_in_order_and_a_shove_is_a_fall():
     assert list(res.cells(cfg.bootstrap)["cell"]) == ["a", "shove", "b", "c"]
 
 
+def test_a_batch_drops_its_ended_episodes_from_the_policy_and_keeps_every_record():
+    """Episodes that fell leave the policy's batch (down to MIN_POLICY_BATCH rows, padded with ended ones) and the
+    batch stops once all have ended; each episode is still exactly the one it is alone (the teacher is per env)."""
+    from ntp_lite.evaluate import MIN_POLICY_BATCH, TeacherPolicy, _cases, run_batch
+
+    env_cfg = dataclasses.replace(EnvConfig.default(), episode_seconds=1.2)
+    shove = {"push_fx": 3000.0, "push_duration": 0.2}
+    rows = [{"cell": f"c{i}", "vx": 0.3, **({**shove, "push_time": 0.1 + 0.1 * i} if i < 4 else {})}
+            for i in range(6)]
+
+    class Recording(TeacherPolicy):
+        sizes: list = []
+
+        def act(self, envs, obs):
+            self.sizes.append(len(envs))
+            return super().act(envs, obs)
+
+    policy = Recording()
+    together = run_batch(policy, _cases(rows), env_cfg)
+    assert together["fell"].tolist() == [True] * 4 + [False] * 2
+    assert policy.sizes[0] == 6 and min(policy.sizes) == MIN_POLICY_BATCH == policy.sizes[-1]
+    assert all(a >= b for a, b in zip(policy.sizes, policy.sizes[1:], strict=False))
+    for i, row in enumerate(rows):
+        alone = run_batch(TeacherPolicy(), _cases([row]), env_cfg)
+        for key in ("xy", "yaw", "qj", "dqj", "feet", "contact", "fell", "fall_time"):
+            np.testing.assert_array_equal(together[key][i], alone[key][0], err_msg=f"{key} of episode {i}")
+    # all ended: the batch stops and the record repeats the last tick
+    policy = Recording()
+    policy.sizes = []
+    ended = run_batch(policy, _cases(rows[:2]), env_cfg)
+    assert ended["fell"].all() and len(policy.sizes) < env_cfg.max_steps
+    last = int(round(np.nanmax(ended["fall_time"]) / env_cfg.control_dt)) - 1  # the tick the last one fell
+    np.testing.assert_array_equal(ended["xy"][:, -1], ended["xy"][:, last])
+
+
 def test_achieved_velocity_of_a_walking_teacher():
     cfg = dataclasses.replace(EvalConfig.tiny(), seconds=4.0, repeats=1)
     res = evaluate(teacher_factory, cfg, scenario="gait", command=(0.4, 0.0, 0.3))

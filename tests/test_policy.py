@@ -269,3 +269,28 @@ def test_symmetric_policy_executes_the_mean_of_the_model_and_its_mirror_image(no
     assert differs  # the tiny random model is far from symmetric: symmetrising changes its actions
     sym.reset_envs([True, False])
     assert sym.steps.tolist() == [0, K + 8]
+
+
+@pytest.mark.parametrize("cache,symmetric", [(True, False), (False, False), (True, True)])
+def test_keep_drops_ended_envs_and_the_others_carry_on_unchanged(normalizer, cache, symmetric):
+    """After ``keep(mask)`` the policy acts for the kept envs only, each exactly as in the full batch (the
+    evaluator drops fallen robots this way); across window slides and an episode restart."""
+    model = _model()
+    K = model.cfg.context
+    full, kept = (StudentPolicy(model, normalizer, cache=cache, symmetric=symmetric) for _ in range(2))
+    full.reset(6)
+    kept.reset(6)
+    mask = np.array([True, False, True, True, False, True])
+    for t, obs in enumerate(_obs_stream(2 * K + 5, 6)):
+        if t == 7:
+            kept.keep(mask)
+        if t == K + 3:  # a new episode in the kept envs' second one
+            full.reset_envs([False, False, True, False, False, False])
+            kept.reset_envs([False, True, False, False])
+        a = full.act(obs)
+        b = kept.act(obs[mask] if t >= 7 else obs)
+        np.testing.assert_allclose(b, a[mask] if t >= 7 else a, atol=1e-6, err_msg=f"step {t}")
+        np.testing.assert_array_equal(kept.window_len, full.window_len[mask] if t >= 7 else full.window_len)
+    assert kept.steps.tolist() == full.steps[mask].tolist()
+    with pytest.raises(ModelError, match="policy.keep"):
+        kept.keep([True, False])
