@@ -288,7 +288,19 @@ def _summary(t: pd.DataFrame, bootstrap: int, seed: int) -> dict:
     return {"tracking_error_mean": float(err.mean()), "tracking_error_ci95": [lo, hi],
             "fall_rate": float(t["fell"].mean()), "falls": int(t["fell"].sum()), "episodes": int(len(t)),
             "achieved_vx_mean": float(t["achieved_vx"].mean()), "achieved_vy_mean": float(t["achieved_vy"].mean()),
-            "achieved_yaw_rate_mean": float(t["achieved_yaw_rate"].mean())}
+            "achieved_yaw_rate_mean": float(t["achieved_yaw_rate"].mean()), **speed_response(t)}
+
+
+def speed_response(t: pd.DataFrame) -> dict:
+    """Least-squares line achieved v_x ≈ offset + slope · commanded v_x over the episodes that did not fall (the
+    protocol's commands span 0.35-0.70 m/s): a policy that follows its command has slope 1 and offset 0; one that
+    drifts toward a speed of its own has slope < 1. None where fewer than 3 walked or the commands do not vary."""
+    walked = t[~t["fell"].astype(bool)]
+    cmd, got = walked["vx"].to_numpy(float), walked["achieved_vx"].to_numpy(float)
+    if len(cmd) < 3 or np.ptp(cmd) < 1e-6:
+        return {"speed_response_slope": None, "speed_response_offset": None}
+    slope, offset = np.polyfit(cmd, got, 1)
+    return {"speed_response_slope": float(slope), "speed_response_offset": float(offset)}
 
 
 def bootstrap_ci(x: np.ndarray, n: int = 2000, seed: int = 0, level: float = 0.95) -> tuple[float, float]:

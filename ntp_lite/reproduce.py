@@ -99,6 +99,8 @@ _ROWS = [
     ("evaluate_student", "tracking_error_mean", "student tracking error [m] (kit recipe: teacher data, "
      "input-action noise 0.3 — a departure)", "0.299 (align, concat)"),
     ("evaluate_student", "fall_rate", "student fall rate (protocol)", "—"),
+    ("evaluate_teacher", "speed_response_slope", "teacher speed response: slope of achieved on commanded v_x", "1"),
+    ("evaluate_student", "speed_response_slope", "student speed response: slope of achieved on commanded v_x", "1"),
     ("evaluate_student_faithful", "tracking_error_mean", "faithful student tracking error [m] (paper's recipe: "
      "all data, no input noise)", "0.299 (align, concat)"),
     ("evaluate_student_faithful", "fall_rate", "faithful student fall rate (protocol)", "—"),

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from ntp_lite import cli
@@ -208,6 +209,19 @@ def test_a_batch_drops_its_ended_episodes_from_the_policy_and_keeps_every_record
     assert ended["fell"].all() and len(policy.sizes) < env_cfg.max_steps
     last = int(round(np.nanmax(ended["fall_time"]) / env_cfg.control_dt)) - 1  # the tick the last one fell
     np.testing.assert_array_equal(ended["xy"][:, -1], ended["xy"][:, last])
+
+
+def test_speed_response_is_the_line_from_commanded_to_achieved_speed_of_the_episodes_that_walked():
+    from ntp_lite.evaluate import speed_response
+
+    cmd = np.array([0.35, 0.45, 0.55, 0.65, 0.70])
+    follows = pd.DataFrame({"vx": cmd, "achieved_vx": cmd, "fell": False})
+    assert speed_response(follows) == pytest.approx({"speed_response_slope": 1.0, "speed_response_offset": 0.0})
+    drifts = follows.assign(achieved_vx=0.25 + 0.67 * cmd)  # toward a speed of its own
+    drifts.loc[0, ["achieved_vx", "fell"]] = [0.0, True]  # a fall does not count
+    assert speed_response(drifts) == pytest.approx({"speed_response_slope": 0.67, "speed_response_offset": 0.25})
+    assert speed_response(follows.assign(fell=[True, True, True, False, False]))["speed_response_slope"] is None
+    assert speed_response(follows.assign(vx=0.5))["speed_response_slope"] is None
 
 
 def test_achieved_velocity_of_a_walking_teacher():
