@@ -4,7 +4,9 @@ Protocol (paper §Experiments): each episode starts at rest (the ``stand`` keyfr
 heading velocity U[0.35, 0.70] m/s, yaw rate U[-0.4, 0.4] rad/s, lateral 0 — for 10 s. The desired planar
 trajectory x*(t) integrates the command from the start pose (heading ψ*(t) = ψ0 + ω·t). The tracking error of an
 episode is (1/T)·Σ_t ‖x(t) - x*(t)‖ over the planar base position. A fallen robot stays where it fell, so a fall
-keeps accumulating error. We report the mean over N = 245 episodes, a bootstrap 95 % CI and the fall rate.
+keeps accumulating error. We report the mean over N = 245 episodes, a bootstrap 95 % CI and the fall rate, and
+beside them the mean achieved velocities and the speed response (:func:`speed_response`: how the achieved forward
+speed follows the commanded one).
 
 Scenarios (:data:`SCENARIOS`; each a table of cases, one episode per row, the same for every policy compared):
 
@@ -331,7 +333,8 @@ def _world(env_cfg: EnvConfig, friction: float, payload: float, leg_scale: float
 
 
 # A policy's batch never shrinks below this many rows: a student's actions for an env are then bit for bit those
-# it gets in a full batch (PyTorch's CPU matrix products round differently for 1 or 2 rows; measured on 3 to 35).
+# it gets in a full batch (measured on a 2-core Xeon, one and two threads: PyTorch's CPU matrix products round
+# differently for 1 and 2 rows, for 3 to 34 exactly as in a batch of 35).
 MIN_POLICY_BATCH = 4
 
 
