@@ -376,15 +376,14 @@ def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, star
     push_f = cases[["push_fx", "push_fy"]].to_numpy()
     idx = envs[0].idx
     rows = np.arange(B)  # the envs the policy acts for: the live ones (padded to MIN_POLICY_BATCH)
+    last = np.full(B, T - 1)  # each episode's last recorded tick
     for k in range(T):
-        if not alive.any():  # every episode ended: the rest of the record repeats the last tick
-            for rec in (xy, yaw, qj, dqj, feet, contact):
-                rec[:, k:] = rec[:, k - 1:k]
+        if not alive.any():
             break
         actions = policy.act([envs[b] for b in rows], obs[rows])
-        stepped = alive.copy()
+        stepped = np.flatnonzero(alive)
         for a, b in zip(actions, rows, strict=True):
-            if stepped[b]:
+            if alive[b]:
                 e = envs[b]
                 if k == push_k[b]:
                     e.push(push_f[b], float(cases["push_duration"].iloc[b]))
@@ -392,23 +391,22 @@ def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, star
                 obs[b] = o
                 if term:
                     alive[b] = False
-                    fall_time[b] = info["time"]
+                    fall_time[b], last[b] = info["time"], k
         keep = _live_rows(alive[rows])
         if alive.any() and not keep.all():
             policy.keep(keep)
             rows = rows[keep]
-        for b, e in enumerate(envs):
-            if not stepped[b]:  # an ended episode's record holds its last state
-                for rec in (xy, yaw, qj, dqj, feet, contact):
-                    rec[b, k] = rec[b, k - 1]
-                continue
-            d = e.data
+        for b in stepped:
+            d = envs[b].data
             xy[b, k] = d.qpos[0:2]
             yaw[b, k] = yaw_of(d.qpos[3:7])
             qj[b, k] = obs[b, OBS_FIELDS["joint_pos"]]
             dqj[b, k] = obs[b, OBS_FIELDS["joint_vel"]]
             feet[b, k] = d.site_xpos[idx.foot_sites]
             contact[b, k] = feet_on_floor(d, idx)
+    for b in np.flatnonzero(~alive):  # an ended episode's record holds its last state
+        for rec in (xy, yaw, qj, dqj, feet, contact):
+            rec[b, last[b] + 1:] = rec[b, last[b]]
     for e in envs:
         e.close()
     refs = np.stack([reference_path(tuple(c), T + 1, env_cfg.control_dt, s[0], s[1])[1:] for c, s in

@@ -187,7 +187,9 @@ def test_a_batch_drops_its_ended_episodes_from_the_policy_and_keeps_every_record
             for i in range(6)]
 
     class Recording(TeacherPolicy):
-        sizes: list = []
+        def __init__(self):
+            super().__init__()
+            self.sizes = []
 
         def act(self, envs, obs):
             self.sizes.append(len(envs))
@@ -204,7 +206,6 @@ def test_a_batch_drops_its_ended_episodes_from_the_policy_and_keeps_every_record
             np.testing.assert_array_equal(together[key][i], alone[key][0], err_msg=f"{key} of episode {i}")
     # all ended: the batch stops and the record repeats the last tick
     policy = Recording()
-    policy.sizes = []
     ended = run_batch(policy, _cases(rows[:2]), env_cfg)
     assert ended["fell"].all() and len(policy.sizes) < env_cfg.max_steps
     last = int(round(np.nanmax(ended["fall_time"]) / env_cfg.control_dt)) - 1  # the tick the last one fell
