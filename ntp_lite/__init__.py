@@ -45,8 +45,7 @@ _EXPORTS.update({name: "ntp_lite.retarget" for name in (
     "time_scale_clip")})
 _EXPORTS.update({"ModelConfig": "ntp_lite.model", "NTPTransformer": "ntp_lite.model",
                  "EpisodeWindows": "ntp_lite.tokens", "Normalizer": "ntp_lite.tokens",
-                 "StudentPolicy": "ntp_lite.policy", "EnsemblePolicy": "ntp_lite.policy",
-                 "load_checkpoint": "ntp_lite.policy",
+                 "StudentPolicy": "ntp_lite.policy", "load_checkpoint": "ntp_lite.policy",
                  "TrainConfig": "ntp_lite.train", "train": "ntp_lite.train",
                  "SelectConfig": "ntp_lite.selection", "select": "ntp_lite.selection"})
 

@@ -500,19 +500,14 @@ def teacher_factory():
 
 
 class StudentFactory:
-    """Picklable factory that loads a student checkpoint in each worker; several checkpoints make an
-    :class:`ntp_lite.policy.EnsemblePolicy` (the mean of their actions)."""
+    """Picklable factory that loads a student checkpoint in each worker."""
 
-    def __init__(self, checkpoint: str | Path | list, symmetric: bool = False):
-        many = isinstance(checkpoint, (list, tuple))
-        self.checkpoint = [str(c) for c in checkpoint] if many else str(checkpoint)
-        self.symmetric = bool(symmetric)
+    def __init__(self, checkpoint: str | Path, symmetric: bool = False):
+        self.checkpoint, self.symmetric = str(checkpoint), bool(symmetric)
 
     def __call__(self):
-        from ntp_lite.policy import EnsemblePolicy, StudentPolicy
+        from ntp_lite.policy import StudentPolicy
 
-        if isinstance(self.checkpoint, list):
-            return StudentBatchPolicy(EnsemblePolicy.from_checkpoints(self.checkpoint, symmetric=self.symmetric))
         return StudentBatchPolicy(StudentPolicy.from_checkpoint(self.checkpoint, symmetric=self.symmetric))
 
 
@@ -527,11 +522,8 @@ def _parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, 
 
 
 def add_cli_arguments(parser) -> None:
-    parser.add_argument("--policy", required=True, nargs="+",
-                        help="'teacher', 'pretrained' (the shipped default student) or a student checkpoint path; "
-                             "several checkpoints (e.g. a run's model.safetensors and its kept model_step*."
-                             "safetensors): an ensemble that executes the mean of their actions (opt-in, not the "
-                             "paper's)")
+    parser.add_argument("--policy", required=True,
+                        help="'teacher', 'pretrained' (the shipped default student) or a student checkpoint path")
     parser.add_argument("--scenario", default="protocol", choices=tuple(SCENARIOS),
                         help="which evaluation (module docstring of ntp_lite.evaluate); default: the paper's protocol")
     parser.add_argument("--episodes", type=int, default=None,
@@ -573,17 +565,11 @@ def _scenario_options(args, cfg: EvalConfig) -> dict:
     return opts
 
 
-def policy_factory(policy, symmetric: bool = False):
-    """``policy`` ("teacher", "pretrained", a checkpoint, or a list of them) -> (picklable factory, name, id for the
-    output folder). A list of several student checkpoints is an ensemble (:class:`ntp_lite.policy.EnsemblePolicy`,
-    opt-in). A missing or corrupt checkpoint fails here, naming it, before any worker starts. ``symmetric``: the
-    student (each member) mirror-symmetrised (``StudentPolicy(symmetric=True)``)."""
-    policies = [str(p) for p in policy] if isinstance(policy, (list, tuple)) else [str(policy)]
-    if not policies:
-        raise ConfigError("--policy: expected 'teacher', 'pretrained' or one or more student checkpoints")
-    if "teacher" in policies:
-        if len(policies) > 1:
-            raise ConfigError(f"--policy: 'teacher' cannot be part of an ensemble; got {policies}")
+def policy_factory(policy: str | Path, symmetric: bool = False):
+    """``policy`` ("teacher", "pretrained" or a checkpoint) -> (picklable factory, name, id for the output folder).
+    A missing or corrupt checkpoint fails here, naming it, before any worker starts. ``symmetric``: the student
+    mirror-symmetrised (``StudentPolicy(symmetric=True)``)."""
+    if str(policy) == "teacher":
         if symmetric:
             raise ConfigError("--symmetric: applies to a student policy, not to 'teacher'")
         return teacher_factory, "teacher", "teacher"
@@ -591,31 +577,24 @@ def policy_factory(policy, symmetric: bool = False):
 
     from ntp_lite.policy import load_checkpoint, pretrained_path
 
-    ckpts, names, digests = [], [], []
-    for p in policies:
-        if p == "pretrained":
-            ckpt, name = pretrained_path(), "pretrained"
-        else:
-            ckpt = Path(p)
-            if not ckpt.exists():
-                raise ConfigError(f"--policy: {p!r} is neither 'teacher', 'pretrained' nor an existing checkpoint")
-            name = ckpt.parent.name if ckpt.is_file() else ckpt.name
-        load_checkpoint(ckpt)
-        weights = ckpt if ckpt.is_file() else ckpt / "model.safetensors"
-        ckpts.append(ckpt)
-        names.append(name)
-        digests.append(hashlib.sha256(weights.read_bytes()).hexdigest())
+    if str(policy) == "pretrained":
+        ckpt, name = pretrained_path(), "student-pretrained"
+    else:
+        ckpt = Path(policy)
+        if not ckpt.exists():
+            raise ConfigError(f"--policy: {str(policy)!r} is neither 'teacher', 'pretrained' nor an existing "
+                              "checkpoint")
+        name = f"student-{ckpt.parent.name if ckpt.is_file() else ckpt.name}"
+    load_checkpoint(ckpt)
+    weights = ckpt if ckpt.is_file() else ckpt / "model.safetensors"
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()
     suffix = ("-symmetric", ":symmetric") if symmetric else ("", "")
-    if len(ckpts) == 1:
-        return StudentFactory(ckpts[0], symmetric), f"student-{names[0]}{suffix[0]}", digests[0] + suffix[1]
-    name = f"ensemble{len(ckpts)}-{names[0]}"
-    return StudentFactory(ckpts, symmetric), name + suffix[0], ":".join(digests) + suffix[1]
+    return StudentFactory(ckpt, symmetric), name + suffix[0], digest + suffix[1]
 
 
-def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, policy: str | Path | list = "teacher",
+def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, policy: str | Path = "teacher",
         scenario: str = "protocol", symmetric: bool = False, **options) -> dict:
-    """The ``evaluate`` stage: one scenario for one policy ("teacher", "pretrained", a checkpoint or a list of
-    checkpoints: an ensemble), written under
+    """The ``evaluate`` stage: one scenario for one policy ("teacher", "pretrained" or a checkpoint), written under
     ``out/eval/<policy>-<scenario>-<hash of cfg, scenario, options, seed, policy weights>/``: ``episodes.csv`` (one
     row per episode; gait numbers for ``gait``), ``metrics.json`` and, for the protocol, ``errors.npz``. Returns the
     CLI's metrics; an evaluation already in its folder is returned as it is (``"reused": True``)."""
@@ -625,8 +604,7 @@ def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, polic
         return {**json.loads((folder / "metrics.json").read_text()), "reused": True}
     res = evaluate(factory, cfg, seed=seed, jobs=jobs, scenario=scenario, **options)
     folder.mkdir(parents=True, exist_ok=True)
-    shown = [str(p) for p in policy] if isinstance(policy, (list, tuple)) else str(policy)
-    metrics = {**res.summary(cfg.bootstrap, seed), "policy": shown, "scenario": scenario,
+    metrics = {**res.summary(cfg.bootstrap, seed), "policy": str(policy), "scenario": scenario,
                **({"symmetric": True} if symmetric else {})}
     if scenario == "protocol":
         np.savez(folder / "errors.npz", commands=res.commands, errors=res.errors, fell=res.fell)
@@ -651,6 +629,5 @@ def run_cli(args) -> dict:
             raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
         cfg = dataclasses.replace(cfg, **{"episodes" if args.scenario == "protocol" else "repeats": args.episodes})
     options = _scenario_options(args, cfg)
-    policy = args.policy[0] if len(args.policy) == 1 else args.policy
-    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, policy=policy, scenario=args.scenario,
+    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, policy=args.policy, scenario=args.scenario,
                symmetric=args.symmetric, **options)

@@ -195,7 +195,8 @@ class StudentPolicy:
 
     def feed(self, action) -> None:
         """Make ``action`` ((n_envs, 20) joint targets [rad]) the previous action the next :meth:`act` sees, in
-        place of the policy's own last output: the action that was executed (an ensemble's mean, a recorded one)."""
+        place of the policy's own last output: the action that was executed, or a recorded one
+        (:func:`open_loop_errors`)."""
         a = torch.as_tensor(np.asarray(action, np.float32), device=self.device)
         if a.shape != (self.n_envs, self.cfg.action_dim):
             raise ModelError(f"policy.feed: expected actions of shape ({self.n_envs}, {self.cfg.action_dim}), "
@@ -266,61 +267,6 @@ class StudentPolicy:
         pred, _ = self.model(torch.cat([obs, o_hat], 1), torch.cat([prev_action, prev_action[:, -1:]], 1),
                              torch.cat([prev_has, ones], 1), torch.cat([valid, ones], 1))
         return pred[:, -2, m:]  # output of the appended observation token
-
-
-class EnsemblePolicy:
-    """Several students as one policy: each tick every member acts on the same observation, the mean of their
-    actions is executed, and every member is fed that mean as its previous action (:meth:`StudentPolicy.feed`), so
-    all of them see the one trajectory that was walked. The same interface as :class:`StudentPolicy` (``reset``,
-    ``reset_envs``, ``keep``, ``act``).
-
-    Opt-in, a DEPARTURE from the paper (which runs one model). Meant for the weights one training run keeps
-    (``train --keep-checkpoints N``: its last checkpoints beside the final weights), which predict about equally
-    well but walk with velocity biases and falls of their own (README, "Nearby weights differ as much as training
-    seeds"); averaging their actions, not their weights, is what the README's "Snapshot ensemble" measures.
-    Compute: one model pass per member per tick.
-    """
-
-    def __init__(self, members: list[StudentPolicy]):
-        members = list(members)
-        if not members:
-            raise ModelError("EnsemblePolicy: expected at least one member policy")
-        dims = {(p.cfg.obs_dim, p.cfg.action_dim) for p in members}
-        if len(dims) != 1:
-            raise ModelError(f"EnsemblePolicy: members disagree on (obs_dim, action_dim): {sorted(dims)}")
-        self.members = members
-        self.cfg = members[0].cfg
-
-    @classmethod
-    def from_checkpoints(cls, paths, device="cpu", stride: int = 1, cache: bool = True,
-                         symmetric: bool = False) -> EnsemblePolicy:
-        return cls([StudentPolicy.from_checkpoint(p, device=device, stride=stride, cache=cache, symmetric=symmetric)
-                    for p in paths])
-
-    @property
-    def n_envs(self) -> int:
-        return self.members[0].n_envs
-
-    def reset(self, n_envs: int) -> None:
-        for p in self.members:
-            p.reset(n_envs)
-
-    def reset_envs(self, mask) -> None:
-        for p in self.members:
-            p.reset_envs(mask)
-
-    def keep(self, mask) -> None:
-        for p in self.members:
-            p.keep(mask)
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        actions = [p.act(obs) for p in self.members]
-        if len(actions) == 1:
-            return actions[0]
-        action = np.mean(actions, axis=0).astype(np.float32)
-        for p in self.members:
-            p.feed(action)
-        return action
 
 
 def open_loop_errors(policy: StudentPolicy, obs: np.ndarray, actions: np.ndarray, feed: str = "own") -> np.ndarray:

@@ -246,6 +246,9 @@ def test_open_loop_errors_feed_own_or_recorded_actions(normalizer):
         assert rec[t] == pytest.approx(float(np.sqrt(np.mean((a - ep.action[t]) ** 2))), abs=1e-5)
     with pytest.raises(ModelError, match="feed"):
         open_loop_errors(policy, ep.obs, ep.action, "teacher")
+    policy.reset(2)
+    with pytest.raises(ModelError, match=r"policy.feed: expected actions of shape \(2, 20\)"):
+        policy.feed(np.zeros((3, 20), np.float32))
 
 
 @pytest.mark.parametrize("cache", [True, False])
@@ -264,7 +267,7 @@ def test_symmetric_policy_executes_the_mean_of_the_model_and_its_mirror_image(no
         np.testing.assert_allclose(a, want, atol=1e-6)
         differs |= bool(t >= K and np.abs(a - r).max() > 1e-4)
         for p, executed in ((real, a), (mirror, mirror_action(a))):  # both streams are fed the executed action
-            p.last_action = (torch.as_tensor(executed) - p._a_mean) / p._a_std
+            p.feed(executed)
         assert a.shape == (2, 20) and sym.window_len.shape == (2,)
     assert differs  # the tiny random model is far from symmetric: symmetrising changes its actions
     sym.reset_envs([True, False])
@@ -294,83 +297,3 @@ def test_keep_drops_ended_envs_and_the_others_carry_on_unchanged(normalizer, cac
     assert kept.steps.tolist() == full.steps[mask].tolist()
     with pytest.raises(ModelError, match="policy.keep"):
         kept.keep([True, False])
-
-
-# ----------------------------------------------------------------------------------------------------
-# ensembles (opt-in): the mean of several students' actions, fed back to every one of them
-@pytest.mark.parametrize("symmetric", [False, True])
-def test_ensemble_executes_the_mean_and_feeds_it_to_every_member(normalizer, symmetric):
-    from ntp_lite.policy import EnsemblePolicy
-
-    models = [_model(seed=s) for s in (0, 1, 2)]
-    ens = EnsemblePolicy([StudentPolicy(m, normalizer, symmetric=symmetric) for m in models])
-    by_hand = [StudentPolicy(m, normalizer, symmetric=symmetric) for m in models]
-    alone = StudentPolicy(models[0], normalizer, symmetric=symmetric)  # the first member on its own
-    ens.reset(3)
-    for p in (*by_hand, alone):
-        p.reset(3)
-    K, strays = models[0].cfg.context, 0.0
-    for obs in _obs_stream(K + 6, 3):
-        a = ens.act(obs)
-        want = np.mean([p.act(obs) for p in by_hand], axis=0).astype(np.float32)
-        np.testing.assert_array_equal(a, want)  # the mean of the members' actions, bit for bit
-        for p in by_hand:  # each member is fed the executed mean as its previous action
-            p.feed(want)
-        strays = max(strays, float(np.abs(a - alone.act(obs)).max()))
-    assert strays > 1e-3  # the ensemble walks a trajectory of its own, not its first member's
-    assert ens.n_envs == 3 and a.shape == (3, 20)
-
-
-def test_ensemble_of_one_is_that_student_and_keep_and_restarts_reach_every_member(normalizer):
-    from ntp_lite.policy import EnsemblePolicy
-
-    model = _model()
-    one, plain = EnsemblePolicy([StudentPolicy(model, normalizer)]), StudentPolicy(model, normalizer)
-    two = EnsemblePolicy([StudentPolicy(_model(seed=s), normalizer) for s in (0, 1)])
-    full = EnsemblePolicy([StudentPolicy(_model(seed=s), normalizer) for s in (0, 1)])
-    for p in (one, plain, two, full):
-        p.reset(4)
-    mask = np.array([True, False, True, True])
-    K = model.cfg.context
-    for t, obs in enumerate(_obs_stream(K + 5, 4)):
-        np.testing.assert_array_equal(one.act(obs), plain.act(obs))
-        if t == 3:
-            two.keep(mask)
-        if t == K:
-            full.reset_envs([False, False, True, False])
-            two.reset_envs([False, True, False])
-        a, b = full.act(obs), two.act(obs[mask] if t >= 3 else obs)
-        np.testing.assert_allclose(b, a[mask] if t >= 3 else a, atol=1e-6, err_msg=f"step {t}")
-    assert [m.steps.tolist() for m in two.members] == [[K + 5, 5, K + 5]] * 2  # restarted at step K
-
-
-def test_ensemble_bad_input_is_a_clear_error(tmp_path, normalizer, capsys):
-    from ntp_lite import cli
-    from ntp_lite.config import ConfigError
-    from ntp_lite.policy import EnsemblePolicy
-
-    with pytest.raises(ModelError, match="at least one member"):
-        EnsemblePolicy([])
-    p = StudentPolicy(_model(), normalizer)
-    p.reset(2)
-    with pytest.raises(ModelError, match=r"policy.feed: expected actions of shape \(2, 20\)"):
-        p.feed(np.zeros((3, 20), np.float32))
-    cfg = TrainConfig.tiny()
-    paths = []
-    for s in (0, 1):
-        model = _model(seed=s)
-        d = tmp_path / f"run{s}"
-        paths.append(str(save_checkpoint(d, model, torch.optim.AdamW(model.parameters()), normalizer, cfg, 0,
-                                         config_hash(cfg))))
-    with pytest.raises(ConfigError, match="--policy.*nope.safetensors"):
-        cli.main(["evaluate", "--preset", "tiny", "--policy", paths[0], str(tmp_path / "nope.safetensors"),
-                  "--out", str(tmp_path / "out")])
-    with pytest.raises(ConfigError, match="'teacher' cannot be part of an ensemble"):
-        cli.main(["evaluate", "--preset", "tiny", "--policy", "teacher", paths[0], "--out", str(tmp_path / "out")])
-    assert not (tmp_path / "out").exists()
-    # two checkpoints: one ensemble evaluation, in a folder of its own, naming both members
-    assert cli.main(["evaluate", "--preset", "tiny", "--policy", *paths, "--episodes", "1",
-                     "--out", str(tmp_path / "out")]) == 0
-    m = __import__("json").loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert m["policy"] == paths and m["episodes"] == 1
-    assert Path(m["errors"]).parent.name.startswith("ensemble2-run0-protocol-")
