@@ -188,16 +188,17 @@ class StudentPolicy:
             B = self.n_envs
             full = torch.as_tensor(self.steps >= self.capacity, device=self.device)[:, None]
             action = torch.where(full, 0.5 * (action[:B] + mirror_action(action[B:])), action[:B])
-            a = (torch.cat([action, mirror_action(action)]) - self._a_mean) / self._a_std
+            self.feed(action)
+        else:
+            self.last_action = a
         self.steps += 1
-        self.last_action = a
         return action.cpu().numpy()
 
     def feed(self, action) -> None:
         """Make ``action`` ((n_envs, 20) joint targets [rad]) the previous action the next :meth:`act` sees, in
-        place of the policy's own last output: the action that was executed, or a recorded one
-        (:func:`open_loop_errors`)."""
-        a = torch.as_tensor(np.asarray(action, np.float32), device=self.device)
+        place of the policy's own last output: the action that was executed (the symmetric policy's mean; its
+        mirror stream gets the mirror image), or a recorded one (:func:`open_loop_errors`)."""
+        a = torch.as_tensor(action, dtype=torch.float32, device=self.device)
         if a.shape != (self.n_envs, self.cfg.action_dim):
             raise ModelError(f"policy.feed: expected actions of shape ({self.n_envs}, {self.cfg.action_dim}), "
                              f"got {tuple(a.shape)}")
