@@ -68,6 +68,11 @@ class TeacherConfig(Presets):
     # integrator_limit) never binds. 0.15 keeps a start from rest at a fast command from winding it up to its limit
     # in the first step, while the robot still accelerates (README, "The teacher's basin")
     integrator_step_limit: float = param(0.6, gt=0, unit="m/s")
+    # heading memory: at each touchdown the heading target becomes ψ ← ψ_measured + heading_memory·(ψ* − ψ_measured)
+    # + ω·t_step. 1 (default) keeps ψ* the integral of the commanded yaw rate since reset, the protocol's own
+    # reference, which no observation window shows; 0 keeps only what the current step adds, so the target is a
+    # function of the measured heading at the last touchdown and the command, both within a student's window
+    heading_memory: float = param(1.0, ge=0, le=1)
     arm_swing_gain: float = 0.6  # shoulder-pitch counter-swing per rad of opposite hip-pitch deviation
     arm_swing_limit: float = 0.2  # [rad]
     slew_linear: float = param(10.0, gt=0)  # command slew limit [m/s²] (after the env's 0.15 s low-pass)
@@ -158,6 +163,10 @@ class Teacher:
                 step = np.clip(cfg.integrator_gain * (vx - vbar) * t_step, -cfg.integrator_step_limit,
                                cfg.integrator_step_limit)
                 self.integ = float(np.clip(self.integ + step, -cfg.integrator_limit, cfg.integrator_limit))
+            if cfg.heading_memory < 1.0:  # forget part of the heading error carried so far (see the field)
+                psi_td = float(yaw_of(data.qpos[3:7]))
+                err = (self.psi_star - psi_td + np.pi) % (2 * np.pi) - np.pi
+                self.psi_star = psi_td + cfg.heading_memory * err
             self.psi_star += wz * t_step
             self.stance, swing = swing, self.stance
             self.t0, s, self.d0 = t, 0.0, None
