@@ -19,16 +19,12 @@ from pathlib import Path
 from ntp_lite.config import atomic_write_text, for_preset, preset_name
 
 SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  # beyond the protocol
-DATA = ("teacher_rollouts", "model_based_rollouts", "retarget_synthetic", "retarget_deepmimic", "retarget_video")
-# The two students (results key suffix -> datasets, TrainConfig overrides on the preset's):
-# * "" — the student: the kit's walking recipe, the one shipped as ``StudentPolicy.pretrained()``. Teacher data
-#   only, and Gaussian noise (std 0.3, normalised) on the previous-action inputs while training. DEPARTURE from the
-#   paper, labelled: the input noise is a kit regulariser (README, "Student": 1 / 245 protocol falls against 7 / 245
-#   without it at training seed 0, 41 / 245 against 55 / 245 at seed 1), and the paper also trains on the
-#   action-free data;
-# * "_faithful" — the paper's recipe: every dataset, no input noise. Trained and evaluated beside it so every run
-#   measures the departure against the faithful recipe.
-STUDENTS = {"": (("teacher_rollouts",), {"action_input_noise": 0.3}), "_faithful": (DATA, {})}
+# The student the main job trains, evaluates and can ship (``StudentPolicy.pretrained()``): the kit's recipe. Teacher
+# data only, and Gaussian noise (std 0.3, normalised) on the previous-action inputs while training. DEPARTURE from
+# the paper, labelled: the input noise is a kit regulariser and the paper also trains on the action-free data
+# (model-based and retargeted). The paper's own recipe, which falls here, is ``python -m ntp_lite study
+# action_free``'s "complete + observation-only" row (docs/research_log.md has both measured).
+STUDENT = (("teacher_rollouts",), {"action_input_noise": 0.3})
 
 
 def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict], dict]]]:
@@ -52,9 +48,9 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
         return lambda r: train.run(for_preset(train.TrainConfig, preset).replace(**overrides), out, seed=seed,
                                    data=[r[k]["dataset"] for k in data])
 
-    def evaluation(who, scenario="protocol"):  # who: "teacher" or a STUDENTS suffix
+    def evaluation(who, scenario="protocol"):  # who: "teacher" or "student"
         return lambda r: evaluate.run(ecfg, out, seed=seed, jobs=2, scenario=scenario,
-                                      policy="teacher" if who == "teacher" else r["train" + who]["checkpoint"])
+                                      policy="teacher" if who == "teacher" else r["train"]["checkpoint"])
 
     return [
         ("robot", lambda r: robot.run(robot.RobotConfig.default(), out, seed=seed)),
@@ -62,9 +58,9 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
         ("model_based_rollouts", rollout("model_based")),
         *((f"retarget_{src}", retarget_run(src)) for src in ("synthetic", "deepmimic", "video")),
         ("evaluate_teacher", evaluation("teacher")),
-        *(stage for who, recipe in STUDENTS.items()  # each student's protocol numbers as soon as it is trained
-          for stage in ((f"train{who}", training(*recipe)), (f"evaluate_student{who}", evaluation(who)))),
-        *((f"scenario_{sc}_{who or 'student'}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "")),
+        ("train", training(*STUDENT)),
+        ("evaluate_student", evaluation("student")),
+        *((f"scenario_{sc}_{who}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "student")),
     ]
 
 
@@ -93,7 +89,6 @@ _ROWS = [
     ("retarget_deepmimic", "mean_keypoint_error_cm_kept", "DeepMimic retarget: keypoint error [cm]", "—"),
     ("retarget_video", "kept_fraction", "video stream: fraction kept by the cost filter", "low-cost subset"),
     ("train", "val_prediction_error", "student: prediction error on held-out teacher episodes", "—"),
-    ("train_faithful", "val_prediction_error", "faithful student: prediction error on held-out teacher episodes", "—"),
     ("evaluate_teacher", "tracking_error_mean", "teacher tracking error [m]", "RL teacher: worse than student"),
     ("evaluate_teacher", "fall_rate", "teacher fall rate (protocol)", "—"),
     ("evaluate_student", "tracking_error_mean", "student tracking error [m] (kit recipe: teacher data, "
@@ -101,9 +96,6 @@ _ROWS = [
     ("evaluate_student", "fall_rate", "student fall rate (protocol)", "—"),
     ("evaluate_teacher", "speed_response_slope", "teacher speed response: slope of achieved on commanded v_x", "1"),
     ("evaluate_student", "speed_response_slope", "student speed response: slope of achieved on commanded v_x", "1"),
-    ("evaluate_student_faithful", "tracking_error_mean", "faithful student tracking error [m] (paper's recipe: "
-     "all data, no input noise)", "0.299 (align, concat)"),
-    ("evaluate_student_faithful", "fall_rate", "faithful student fall rate (protocol)", "—"),
 ]
 
 

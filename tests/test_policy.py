@@ -175,7 +175,7 @@ def test_ship_a_reproduce_run_from_its_results(tmp_path, normalizer, shipped_her
                            config_hash(cfg))
     measured = {"tracking_error_mean": 0.4, "tracking_error_ci95": [0.3, 0.5], "falls": 1, "episodes": 4}
     results = tmp_path / "results.json"
-    results.write_text(json.dumps({"train": {"checkpoint": str(ckpt)}, "train_faithful": {"checkpoint": "x"},
+    results.write_text(json.dumps({"train": {"checkpoint": str(ckpt)},
                                    "evaluate_student": measured}))
     out = shipped_here.ship_results(results)
     assert out["measured"] == measured and shipped_here.PRETRAINED_WEIGHTS.read_bytes() == Path(ckpt).read_bytes()

@@ -14,13 +14,10 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
     assert results["robot"]["nu"] == 20
     assert results["teacher_rollouts"]["falls"] == 0
     assert results["train"]["steps"] > 0 and results["train"]["val_prediction_error"] > 0
-    # the student (kit recipe: teacher data, input-action noise) beside the faithful one (all data, no noise)
-    kit, faithful = (load_checkpoint(results[k]["checkpoint"])[2] for k in ("train", "train_faithful"))
-    assert kit["train_config"]["action_input_noise"] == 0.3 and faithful["train_config"]["action_input_noise"] == 0
-    assert len(kit["data"]) == 1 < len(faithful["data"]) == len(reproduce.DATA)
-    for key in ("evaluate_teacher", "evaluate_student", "evaluate_student_faithful"):
-        lo, hi = results[key]["tracking_error_ci95"]
-        assert lo <= results[key]["tracking_error_mean"] <= hi
+    # one student, the kit's recipe: teacher data, input-action noise (the paper's recipe is a study row)
+    kit = load_checkpoint(results["train"]["checkpoint"])[2]
+    assert kit["train_config"]["action_input_noise"] == 0.3 and len(kit["data"]) == 1
+    assert results["evaluate_student"]["episodes"] == results["evaluate_teacher"]["episodes"] > 0
     md = (tmp_path / "run" / "results.md").read_text()
     assert "teacher tracking error" in md
     for sc in reproduce.SCENARIOS:  # every scenario's cells, teacher beside student

@@ -224,7 +224,8 @@ def test_arms_counter_swing_against_the_opposite_leg(env):
 
 @pytest.mark.parametrize("field, value", [("step_period", 0.0), ("swing_apex", 0.3), ("alip_height", 2.0),
                                           ("step_y_range", (0.5, 0.1)), ("swing_feedback", -1.0),
-                                          ("step_hurry", 5.0)])
+                                          ("step_hurry", 5.0), ("heading_memory", 1.5),
+                                          ("heading_memory", -0.1)])
 def test_bad_teacher_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         TeacherConfig(**{field: value})
@@ -335,3 +336,29 @@ def test_integrator_step_limit_keeps_a_fast_start_from_winding_it_up(env):
     limited = first_steps(dataclasses.replace(data_teacher, integrator_step_limit=0.05))
     assert max(unlimited) > 0.2, unlimited
     assert 0.0 < max(limited) <= 0.05 + 1e-12, limited
+
+
+def test_heading_memory_zero_restarts_the_heading_target_from_the_measured_heading(env):
+    """With heading_memory 0 every touchdown sets ψ* to the heading measured on that tick plus the commanded yaw
+    rate times the step's duration, whatever error it carried; with the default (1) ψ* only integrates the command,
+    so the two differ once the torso lags the command."""
+    def touchdowns(cfg):
+        env.reset(seed=0)
+        teacher = Teacher(env.model, cfg)
+        teacher.reset(env.data)
+        rows, last_t0 = [], teacher.t0
+        for _ in range(100):
+            psi = float(yaw_of(env.data.qpos[3:7]))
+            targets, info = teacher.act(env.data, (0.3, 0.0, 0.4))
+            if teacher.t0 != last_t0:  # a touchdown on this tick
+                rows.append((info["psi_star"], psi, teacher.t0 - last_t0, teacher.cmd[2]))
+                last_t0 = teacher.t0
+            env.step(targets)
+        return rows
+
+    forgetful = touchdowns(dataclasses.replace(TeacherConfig(), heading_memory=0.0))
+    assert len(forgetful) >= 4
+    for psi_star, psi, t_step, wz in forgetful:
+        assert psi_star == pytest.approx(psi + wz * t_step, abs=1e-9)
+    integral = touchdowns(TeacherConfig())
+    assert max(abs(a[0] - (a[1] + a[3] * a[2])) for a in integral) > 1e-3  # the default carries the lag along
