@@ -100,6 +100,12 @@ class RolloutConfig(Validated):
     # N(0, start_perturbation²) [rad] (clipped to its range); the teacher has to catch the pose before walking
     perturbed_start_fraction: float = param(0.0, ge=0, le=1)
     start_perturbation: float = param(0.03, ge=0, le=0.5, unit="rad")
+    # recovery data up to a loss of balance (opt-in; None = a fallen episode is dropped): a fallen episode is kept
+    # up to this many seconds before its fall, so the states where the teacher still recovered from its noise are in
+    # the data and the last ones, which no action saves, are not (MoCapAct cuts noisy expert rollouts the same way).
+    # It is still counted as a fall; one that falls within this time of its start leaves nothing to keep and is
+    # recorded as dropped
+    keep_before_fall: float | None = param(None, ge=0, optional=True, unit="s")
 
     def _cross_checks(self):
         for w in (self.warmup, *self.warmup_levels):
@@ -344,7 +350,18 @@ class EpisodeMaker:
         if self._env is None:
             self._env = DigitEnv(self.cfg.env)
         res, _ = run_episode(self._env, self.cfg, seed)
+        if res.fell and self.cfg.keep_before_fall is not None:
+            return cut_before_fall(res.episode, res.fall_time - self.cfg.keep_before_fall, self.cfg.env.control_dt)
         return res.episode
+
+
+def cut_before_fall(ep: Episode, until: float, dt: float) -> Episode | None:
+    """The frames of ``ep`` recorded before time ``until`` [s] (``keep_before_fall``), or None under 2 frames."""
+    n = int(np.ceil(until / dt - 1e-9))
+    if n < 2:
+        return None
+    return ep._replace(obs=ep.obs[:n], action=ep.action[:n], has_action=ep.has_action[:n],
+                       meta={**ep.meta, "cut_at_s": round(n * dt, 6)})
 
 
 def rollout(cfg: RolloutConfig, out: str | Path, *, seed: int = 0, jobs: int = 1,
@@ -353,7 +370,8 @@ def rollout(cfg: RolloutConfig, out: str | Path, *, seed: int = 0, jobs: int = 1
     out = Path(out)
     t0 = time.perf_counter()
     result = generate(out, EpisodeMaker(cfg), cfg.episodes, seed=seed, config=to_dict(cfg),
-                      shard_size=cfg.shard_size, jobs=jobs, shard=shard, progress=progress)
+                      shard_size=cfg.shard_size, jobs=jobs, shard=shard, progress=progress,
+                      keep_falls=cfg.keep_before_fall is not None)
     wall = time.perf_counter() - t0
     metrics = {"episodes": result.attempted, "falls": result.falls, "fall_rate": result.fall_rate,
                "dataset": str(out), "kept": result.episodes_written, "shards_done": len(result.shards_done),

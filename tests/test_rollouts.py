@@ -151,6 +151,24 @@ def test_falls_are_recorded_and_fallen_episodes_dropped(env, tmp_path):
     assert man["records"][0]["status"] == "fell"
 
 
+def test_keep_before_fall_keeps_a_fallen_episode_up_to_its_last_seconds(env, tmp_path):
+    """keep_before_fall = 0.3 s: the fallen episode is written, still counted as a fall, and holds exactly the
+    frames recorded before 0.3 s ahead of its fall; a fall sooner after the start than that is dropped."""
+    shove = _tiny("teacher", episodes=1, push_probability=1.0, push_force=(3000.0, 3000.0),
+                  push_window=(0.6, 0.7), keep_before_fall=0.3)
+    full, _ = run_episode(env, shove, seed=episode_seed(0, 0))  # the dataset's first attempt
+    m = rollout(shove, tmp_path / "ds", seed=0, progress=False)
+    assert (m["episodes"], m["falls"], m["kept"]) == (1, 1, 1)
+    ep = open_dataset(tmp_path / "ds").episodes[0]
+    n = int(np.ceil((full.fall_time - 0.3) / shove.env.control_dt - 1e-9))
+    assert 0 < n < len(full.episode.obs) and len(ep.obs) == n and ep.meta["fell"] is True
+    np.testing.assert_array_equal(ep.obs, full.episode.obs[:n])
+    np.testing.assert_array_equal(ep.action, full.episode.action[:n])
+    late = dataclasses.replace(shove, keep_before_fall=full.fall_time)  # nothing left before the cut
+    m = rollout(late, tmp_path / "late", seed=0, progress=False)
+    assert (m["kept"], m["falls"]) == (0, 0)  # recorded as dropped
+
+
 def test_command_sampling_respects_ranges_and_envelope():
     rng = np.random.default_rng(0)
     for source in ("teacher", "model_based"):
@@ -272,7 +290,7 @@ def test_bad_command_and_shard_text_are_clear_errors(tmp_path, flag, text, match
 
 
 @pytest.mark.parametrize("field, value", [("episodes", 0), ("push_probability", 1.5), ("warmup", 20.0),
-                                          ("fixed_command", (0.5, 0.0))])
+                                          ("fixed_command", (0.5, 0.0)), ("keep_before_fall", -0.5)])
 def test_bad_rollout_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=f"RolloutConfig.{field}"):
         _tiny("teacher", **{field: value})
