@@ -7,6 +7,7 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
 * ``pushes`` (share of episodes with one 60 N push), ``perturbed_starts`` (share starting from a perturbed pose);
 * ``commands``: ``CommandRange`` overrides of the teacher's command distribution, e.g. ``{"std": [0.4, 0.1, 0.4]}``;
 * ``command_changes``: extra command draws per episode at random times (piecewise-constant commands);
+* ``keep_before_fall``: keep each fallen episode up to this many seconds before its fall instead of dropping it;
 * ``train``: ``TrainConfig`` overrides, e.g. ``{"steps": 8000, "action_input_noise": 0.3}``;
 * ``context``: the model's context K;
 * ``dagger``: ``{"rounds": N, "episodes": M}`` adds N DAgger rounds (``ntp_lite.dagger``, departs from the paper)
@@ -49,7 +50,8 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
         warmup_levels=tuple(spec.get("warmups", base.warmup_levels)),
         push_probability=spec.get("pushes", base.push_probability),
         perturbed_start_fraction=spec.get("perturbed_starts", base.perturbed_start_fraction),
-        command_changes=spec.get("command_changes", base.command_changes))
+        command_changes=spec.get("command_changes", base.command_changes),
+        keep_before_fall=spec.get("keep_before_fall", base.keep_before_fall))
     data = rollout(cfg, out / "data", seed=spec.get("seed", 0), jobs=jobs, progress=False)
     tcfg = TrainConfig.default().replace(**spec.get("train", {}))
     if "context" in spec:
