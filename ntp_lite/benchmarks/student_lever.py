@@ -76,12 +76,53 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
+def lever_of(spec: dict) -> tuple[str, int, int]:
+    """(the lever: the spec without its seeds, as sorted JSON; data seed; training seed) of a row's spec."""
+    lever = {k: v for k, v in spec.items() if k != "seed"}
+    train_cfg = {k: v for k, v in lever.get("train", {}).items() if k != "seed"}
+    lever = {k: v for k, v in lever.items() if k != "train"} | ({"train": train_cfg} if train_cfg else {})
+    return json.dumps(lever, sort_keys=True), int(spec.get("seed", 0)), int(spec.get("train", {}).get("seed", 0))
+
+
+def reliability_table(rows: list[dict], teacher_tracking: float) -> str:
+    """Markdown: one line per lever with every (data seed, training seed) run's falls / tracking / ratio to the
+    teacher on the same paired commands, and the min / median / max of falls and ratio over the runs."""
+    groups: dict[str, list[tuple[int, int, dict]]] = {}
+    for r in rows:
+        lever, data_seed, train_seed = lever_of(r["spec"])
+        groups.setdefault(lever, []).append((data_seed, train_seed, r))
+    out = ["| Lever (spec without seeds) | Runs: data seed/training seed → falls of N, tracking [m], ratio, slope "
+           "| Falls min / median / max | Ratio min / median / max |", "|---|---|---|---|"]
+    for lever, runs in groups.items():
+        runs.sort(key=lambda x: (x[0], x[1]))
+        cells = [f"{d}/{t}: {r['falls']}/{r['episodes']}, {r['tracking_error_mean']:.3f}, "
+                 f"{r['tracking_error_mean'] / teacher_tracking:.2f}×, {r['speed_response_slope']:.2f}"
+                 for d, t, r in runs]
+        falls = np.array([r["falls"] for *_, r in runs])
+        ratio = np.array([r["tracking_error_mean"] for *_, r in runs]) / teacher_tracking
+        out.append(f"| `{lever}` | {'; '.join(cells)} | {falls.min()} / {np.median(falls):g} / {falls.max()} | "
+                   f"{ratio.min():.2f} / {np.median(ratio):.2f} / {ratio.max():.2f} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--spec", default="{}", help="JSON spec of the row (see the module docstring)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", help="the row's folder (data, checkpoints, eval.npz)")
     p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--table", metavar="ROWS_JSONL", help="print the reliability table of the rows in this file "
+                   "(one JSON row per line, as this script prints them; teacher tracking from --teacher-tracking)")
+    p.add_argument("--teacher-tracking", type=float, default=None, metavar="M",
+                   help="the teacher's protocol tracking error on the same commands [m], for the ratio")
     a = p.parse_args()
+    if a.table:
+        if a.teacher_tracking is None or not a.teacher_tracking > 0:
+            p.error("--teacher-tracking: a positive tracking error [m] is needed with --table")
+        rows = [json.loads(line) for line in Path(a.table).read_text().splitlines() if line.strip()]
+        print(reliability_table([r for r in rows if "falls" in r and "spec" in r], a.teacher_tracking))
+        return
+    if not a.out:
+        p.error("--out: required to run a row")
     print(json.dumps(run(json.loads(a.spec), Path(a.out), a.jobs), default=str))
 
 
