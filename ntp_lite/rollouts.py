@@ -140,19 +140,21 @@ class RolloutConfig(Validated):
     # episodes clean) and one start (from rest, or after 1 s of stepping in place); see data_cards/teacher_rollouts.md.
     # The data's teacher adapts its step time from the first step (hurry_after_steps = 0): it survives more of the
     # noise (σ 0.05: 32 / 60 falls against 40 / 60) and the episodes it falls in are dropped; the reference teacher
-    # of the evaluations keeps the 4-step delay, which never fell from rest (README, "The teacher's basin").
+    # of the evaluations keeps the 4-step delay, which never fell from rest (research log, "Starts from rest").
     # Perturbed-pose starts and pushes are opt-in (perturbed_start_fraction, push_probability): adding a quarter of
-    # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (README, "Student")
+    # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (row e7 of the research log's
+    # "The student walks: the lever table")
     NOISE_MIX = (0.0, 0.01, 0.02, 0.03)
     WARMUP_MIX = (0.0, 1.0)
     # Limiting its integrator per step (integrator_step_limit 0.15) stops its falls in clean starts from rest (4 → 0
-    # of 200) but is opt-in: the students trained on such data fell more often or tracked worse (README, rows e14,
-    # e15)
+    # of 200) but is opt-in: the students trained on such data fell more often or tracked worse (research log,
+    # "The integrator limit: not adopted", rows e14, e15)
     MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX, teacher=TeacherConfig(hurry_after_steps=0))
 
     @classmethod
     def default(cls) -> RolloutConfig:
-        # 600 teacher episodes: ~8 % fall under the noise mix and are dropped (README, "Student")
+        # 600 teacher episodes: ~8 % fall under the noise mix and are dropped
+        # (research log, "Wall time of `make reproduce`")
         return cls(episodes=600, **cls.MIX)
 
     @classmethod

@@ -1,10 +1,10 @@
 """Closed-loop checkpoint selection: of the weights training kept, the ones that track best on validation commands.
 
 Why. The weights one training run passes through differ in closed loop as much as training seeds do, at equal
-held-out prediction error (README, "Nearby weights differ as much as training seeds": one run's weights at steps
-3,000, 3,500 and 4,000 fall in 0, 45 and 5 of 245 protocol episodes, prediction errors 0.090, 0.090 and 0.091),
-while a given set of weights falls at about the same rate on other commands. The prediction error cannot tell
-such weights apart; a closed-loop evaluation on commands of their own can.
+held-out prediction error (docs/research_log.md, "Nearby weights differ as much as training seeds": one run's
+weights at steps 3,000, 3,500 and 4,000 fall in 0, 45 and 5 of 245 protocol episodes, prediction errors 0.090,
+0.090 and 0.091), while a given set of weights falls at about the same rate on other commands. The prediction
+error cannot tell such weights apart; a closed-loop evaluation on commands of their own can.
 
 What. ``TrainConfig.keep_checkpoints`` keeps a run's weights at its last checkpoint steps beside the final ones;
 :func:`select` evaluates each candidate on ``episodes`` validation episodes of the paper's protocol and returns the
@@ -18,7 +18,7 @@ numbers of the chosen weights are measured on commands the choice did not see.
 
 Opt-in, and not in the main job's recipe (a kit tool; the paper does not say how its checkpoint was chosen): on
 the default preset it trades tracking for falls rather than finding weights that meet both of the kit's targets
-(README, "Checkpoint selection": at training seeds 1 and 2 the weights it chose fell in none of 100 validation
+(research log, "Checkpoint selection": at training seeds 1 and 2 the weights it chose fell in none of 100 validation
 episodes but tracked at 2.4-2.7x the teacher, where the final weights fell in 10 of them at 1.7-2.0x; on the
 protocol 3 and 1 / 245 falls at 2.3x and 2.1x, against 33 and 18 / 245 at 1.8x). Also a
 measuring instrument: every candidate's validation numbers, and each episode's achieved velocities in its

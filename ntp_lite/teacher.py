@@ -1,7 +1,7 @@
 """A training-free walking teacher: ALIP one-step foot placement emitting 20 joint position targets at 50 Hz.
 
-Documented in ``data_cards/teacher_rollouts.md`` and the README ("The teacher's basin"); the § numbers only label
-the steps. Per 50 Hz tick:
+Documented in ``data_cards/teacher_rollouts.md`` and docs/research_log.md, "The teacher's basin and recovery data";
+the § numbers only label the steps. Per 50 Hz tick:
 
 1. gait clock: nominal step period T, stance switch at s >= 1 or on swing-foot touchdown after s > 0.5; the
    clock runs faster while the planned foothold is clipped (step-time adaptation, ``step_hurry``);
@@ -18,7 +18,7 @@ the steps. Per 50 Hz tick:
 
 Steps 1 and 4's feedback terms are what let the teacher survive joint-level errors (noise on its targets): with
 both off it falls in 42 / 60 episodes at OU σ 0.03 rad and 60 / 60 at σ 0.05; with both on in 13 / 60 and
-40 / 60 (README, "The teacher's basin").
+40 / 60 (research log, "What we changed: swing-foot feedback and step-time adaptation").
 
 The teacher reads privileged simulator state (a teacher may); the student only ever sees the 49-d observation.
 ``act`` makes no random draws: given the model, the config and the state it is deterministic.
@@ -66,7 +66,7 @@ class TeacherConfig(Presets):
     integrator_start: float = 0.0  # [s]
     # anti-windup (opt-in): the integrator moves by at most this much per step [m/s]; the default (2 ×
     # integrator_limit) never binds. 0.15 keeps a start from rest at a fast command from winding it up to its limit
-    # in the first step, while the robot still accelerates (README, "The teacher's basin")
+    # in the first step, while the robot still accelerates (research log, "Starts from rest")
     integrator_step_limit: float = param(0.6, gt=0, unit="m/s")
     # heading memory: at each touchdown the heading target becomes ψ ← ψ_measured + heading_memory·(ψ* − ψ_measured)
     # + ω·t_step. 1 (default) keeps ψ* the integral of the commanded yaw rate since reset, the protocol's own
@@ -79,7 +79,8 @@ class TeacherConfig(Presets):
     slew_yaw: float = param(10.0, gt=0)  # [rad/s²]
     # task-space feedback on the swing foot: the IK target is the planned point plus swing_feedback × (last tick's
     # target − the foot's measured position), so servo lag and joint errors are corrected within the step
-    # (README, "The teacher's basin": OU σ 0.03 rad, 42 / 60 falls without, 12 / 60 with 1.0)
+    # (research log, "What we changed: swing-foot feedback and step-time adaptation": OU σ 0.03 rad, 42 / 60 falls
+    # without, 12 / 60 with 1.0)
     swing_feedback: float = param(1.0, ge=0, le=3)
     # step-time adaptation: while the planned foothold is clipped (beyond max_step_x or step_y_range, or crossing)
     # the gait clock runs (1 + step_hurry) times faster, so the foot lands before the state drifts further
@@ -88,7 +89,7 @@ class TeacherConfig(Presets):
     hurry_after_steps: int = param(4, ge=0, integer=True)
     # ankle strategy (opt-in, 0 = off): while the planned foothold is clipped, the stance ankle moves the centre of
     # pressure towards where the foot should have gone, by ankle_gain × (wanted − clipped foothold) and at most
-    # ankle_cop_limit (sagittal, lateral; the sole is 0.235 × 0.08 m). README, "The teacher's basin": σ 0.05 falls
+    # ankle_cop_limit (sagittal, lateral; the sole is 0.235 × 0.08 m). Research log, "Ankle strategy": σ 0.05 falls
     # 114 / 200 → 79 / 200 at gain 3 (data teacher); off in every preset (its data trained a worse student, row e13)
     ankle_gain: float = param(0.0, ge=0, le=20)
     ankle_cop_limit: tuple[float, float] = param((0.06, 0.025), ge=0, le=0.1, length=2, unit="m")

@@ -90,7 +90,7 @@ class TrainConfig(Presets):
     action_input_noise: float = param(0.0, ge=0, le=5)
     # add the left-right mirror image of every training episode (``ntp_lite.layout.mirror_obs``; opt-in, not in
     # the paper): the teacher always takes its first step with the right foot, and a mirror-symmetrised policy
-    # (``StudentPolicy(symmetric=True)``) runs the model on mirrored contexts too (README, "Mirror symmetry").
+    # (``StudentPolicy(symmetric=True)``) runs the model on mirrored contexts too (research log, "Mirror symmetry").
     # Validation episodes stay as recorded
     mirror_augment: bool = False
     log_interval: int = param(50, ge=1, integer=True)

@@ -247,7 +247,7 @@ def _noisy_falls(cfg: TeacherConfig, sigma: float, seeds) -> int:
 
 def test_swing_feedback_and_step_hurry_make_the_teacher_survive_noise():
     """OU σ 0.03 rad on all 20 targets, 6 s, 8 fixed seeds: the default teacher falls far less than with its
-    two feedback terms off (README "The teacher's basin" has the 60-episode numbers)."""
+    two feedback terms off (60-episode numbers: docs/research_log.md, "The teacher's basin and recovery data")."""
     seeds = range(8)
     plain = dataclasses.replace(TeacherConfig(), swing_feedback=0.0, step_hurry=0.0)
     n_plain = _noisy_falls(plain, 0.03, seeds)

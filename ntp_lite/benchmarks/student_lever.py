@@ -1,4 +1,7 @@
-"""One row of the README's student lever table: teacher data -> training -> closed-loop protocol, end to end.
+"""One row of the student lever table: teacher data -> training -> closed-loop protocol, end to end.
+
+The table: docs/research_log.md, "The student walks: the lever table" (also docs/student_levers.csv); this
+session's rows are in docs/results/levers.jsonl.
 
 A row is a JSON spec; every field is optional (defaults: the default preset):
 

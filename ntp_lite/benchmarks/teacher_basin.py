@@ -4,7 +4,8 @@ Each episode is an ordinary teacher rollout of the default preset (``ntp_lite.ro
 command, 10 s) with one noise level σ on every executed target and one warm-up, for ``TeacherConfig()`` with any
 override: ``--set hurry_after_steps=0`` gives the default preset's data teacher, i.e. the numbers
 ``python -m ntp_lite rollout --action-noise σ --warmup W`` reports.
-Used for the README's table "The teacher's basin" (each row is one invocation of this script).
+The basin table (docs/research_log.md, "What we changed: swing-foot feedback and step-time adaptation"; also
+docs/teacher_basin.csv) comes from it, each row one invocation of this script.
 ``--protocol N`` instead runs that teacher on the paper's protocol with N episodes (``ntp_lite.evaluate``, seed 0,
 the commands every student is compared on) and prints its tracking error: what a teacher setting costs
 in tracking, which the data's teacher passes on to the student.
