@@ -18,7 +18,9 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
 * ``eval_episodes``: protocol episodes (default 245), seed 0, the same paired commands as
   ``python -m ntp_lite evaluate --policy teacher``.
 
-Data and checkpoints are cached under ``--out`` (a rerun resumes), and the last stdout line is one JSON object.
+Data and checkpoints are cached under ``--out`` (a rerun resumes; the data is shared by every row with the same data
+spec, each training config gets its own ``train-<hash>`` folder, ``eval-<hash>.npz`` and ``row-<hash>.json``), and the
+last stdout line is the row as one JSON object.
 
     .venv/bin/python -m ntp_lite.benchmarks.student_lever --out runs/levers/noise03 \\
         --spec '{"episodes": 600, "noise": [0, 0.01, 0.02, 0.03], "warmups": [0, 1]}'
@@ -34,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ntp_lite.config import atomic_write_text, config_hash
 from ntp_lite.dagger import DaggerConfig
 from ntp_lite.dagger import run as dagger_run
 from ntp_lite.dataset import open_dataset
@@ -60,23 +63,29 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     if "context" in spec:
         tcfg = tcfg.replace(model=tcfg.model.replace(context=spec["context"]))
     rounds = []
+    # one folder per training config and DAgger spec, so rows that share data (e.g. training seeds) never overwrite
+    # each other's checkpoints or evaluations
+    run_id = config_hash(tcfg, spec.get("dagger"))
     if "dagger" in spec:
         dcfg = DaggerConfig(**spec["dagger"])
         dcfg = dataclasses.replace(dcfg, rollout=dataclasses.replace(dcfg.rollout, teacher=cfg.teacher))
-        tr, rounds = dagger_run(tcfg, [open_dataset(out / "data")], out / "dagger", dcfg, jobs=jobs)
+        tr, rounds = dagger_run(tcfg, [open_dataset(out / "data")], out / f"dagger-{run_id}", dcfg, jobs=jobs)
     else:
-        tr = train(tcfg, [open_dataset(out / "data")], out / "train", progress=False)
+        tr = train(tcfg, [open_dataset(out / "data")], out / f"train-{run_id}", progress=False)
     ecfg = dataclasses.replace(EvalConfig.default(), episodes=spec.get("eval_episodes", 245))
     res = evaluate(StudentFactory(tr.checkpoint), ecfg, seed=0, jobs=jobs)
-    np.savez(out / "eval.npz", commands=res.commands, errors=res.errors, fell=res.fell, fall_time=res.fall_time)
+    np.savez(out / f"eval-{run_id}.npz", commands=res.commands, errors=res.errors, fell=res.fell,
+             fall_time=res.fall_time)
     alive = ~res.fell
-    return {"spec": spec, "data_falls": data["falls"], "data_kept": data["kept"],
+    row = {"spec": spec, "data_falls": data["falls"], "data_kept": data["kept"],
             "val_prediction_error": tr.val_prediction_error, "checkpoint": tr.checkpoint,
             **res.summary(ecfg.bootstrap, 0),
             "tracking_error_survivors": float(res.errors[alive].mean()) if alive.any() else None,
             "dagger_rounds": rounds,
             "median_fall_time_s": float(np.nanmedian(res.fall_time)) if res.fell.any() else None,
             "wall_s": round(time.perf_counter() - t0, 1)}
+    atomic_write_text(out / f"row-{run_id}.json", json.dumps(row, default=str) + "\n")
+    return row
 
 
 def lever_of(spec: dict) -> tuple[str, int, int]:
@@ -99,7 +108,8 @@ def reliability_table(rows: list[dict], teacher_tracking: float) -> str:
     for lever, runs in groups.items():
         runs.sort(key=lambda x: (x[0], x[1]))
         cells = [f"{d}/{t}: {r['falls']}/{r['episodes']}, {r['tracking_error_mean']:.3f}, "
-                 f"{r['tracking_error_mean'] / teacher_tracking:.2f}×, {r['speed_response_slope']:.2f}"
+                 f"{r['tracking_error_mean'] / teacher_tracking:.2f}×, "
+                 + (f"{r['speed_response_slope']:.2f}" if r.get("speed_response_slope") is not None else "—")
                  for d, t, r in runs]
         falls = np.array([r["falls"] for *_, r in runs])
         ratio = np.array([r["tracking_error_mean"] for *_, r in runs]) / teacher_tracking
@@ -111,7 +121,7 @@ def reliability_table(rows: list[dict], teacher_tracking: float) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--spec", default="{}", help="JSON spec of the row (see the module docstring)")
-    p.add_argument("--out", help="the row's folder (data, checkpoints, eval.npz)")
+    p.add_argument("--out", help="the row's folder (data; checkpoints and evaluations per training config)")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--table", metavar="ROWS_JSONL", help="print the reliability table of the rows in this file "
                    "(one JSON row per line, as this script prints them; teacher tracking from --teacher-tracking)")
