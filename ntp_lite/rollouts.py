@@ -137,7 +137,9 @@ class RolloutConfig(Validated):
         return dataclasses.replace(base, source=source)
 
     # the recovery-data mix of the default and paper presets: per episode one noise level (a quarter of the
-    # episodes clean) and one start (from rest, or after 1 s of stepping in place); see data_cards/teacher_rollouts.md.
+    # episodes clean), and every episode starts walking from rest at t = 0, as every protocol episode does (the
+    # students fell 2–3 s after a start from rest when only half the data started there; all from rest, no student
+    # fell at any training seed measured: research log, "A recipe at every seed"); see data_cards/teacher_rollouts.md.
     # The data's teacher adapts its step time from the first step (hurry_after_steps = 0): it survives more of the
     # noise (σ 0.05: 32 / 60 falls against 40 / 60) and the episodes it falls in are dropped; the reference teacher
     # of the evaluations keeps the 4-step delay, which never fell from rest (research log, "Starts from rest").
@@ -145,7 +147,7 @@ class RolloutConfig(Validated):
     # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (row e7 of the research log's
     # "The student walks: the lever table")
     NOISE_MIX = (0.0, 0.01, 0.02, 0.03)
-    WARMUP_MIX = (0.0, 1.0)
+    WARMUP_MIX = (0.0,)
     # Limiting its integrator per step (integrator_step_limit 0.15) stops its falls in clean starts from rest (4 → 0
     # of 200) but is opt-in: the students trained on such data fell more often or tracked worse (research log,
     # "The integrator limit: not adopted", rows e14, e15)
