@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.ntp_lite-installed
 export PATH := $(abspath $(VENV))/bin:$(PATH)
 export MUJOCO_GL ?= egl
 
-.PHONY: venv reproduce test lint bench book media clean
+.PHONY: venv reproduce test demo lint bench book media clean
 
 $(STAMP): environment/requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (set PYTHON=...)"; exit 1; }
@@ -35,9 +35,13 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m ntp_lite bench all
 
-## the README's picture: teacher and shipped student walking side by side
+## the one-minute look: teacher and shipped student on one command, a GIF under runs/demo/ and their tracking errors
+demo: $(STAMP)
+	$(PY) -m ntp_lite demo --out runs
+
+## the README's picture: the demo's GIF, written where the README shows it
 media: $(STAMP)
-	$(PY) -c "from ntp_lite.notebook import walk_gif; print(walk_gif('notebooks/media/walk.gif'))"
+	$(PY) -m ntp_lite demo --video notebooks/media/walk.gif
 
 ## every notebook executed and rendered to HTML with its outputs under runs/book/ (BOOK_TINY=0: default preset)
 BOOK_TINY ?= 1

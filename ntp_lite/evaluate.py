@@ -471,18 +471,22 @@ def clip(policy_factory, command, *, seconds: float = 6.0, push: tuple[float, fl
     """Frames of one rendered episode (every ``every``-th control step) and what happened.
 
     ``push``: (fx [N], fy [N], time [s]) for 0.1 s in the world frame. Returns (frames, {"fell", "fall_time",
-    "mean_speed", "distance"}); render with ``mediapy.show_video(frames, fps=50 / every)``.
+    "mean_speed", "distance", "tracking_error"}); render with ``mediapy.show_video(frames, fps=50 / every)``.
+    ``tracking_error`` is the protocol's for this one episode: the mean distance to the path the command integrates
+    from the start pose, a fallen robot staying where it fell.
     """
     env_cfg = dataclasses.replace(env_cfg or EnvConfig.default(), episode_seconds=seconds)
     env = DigitEnv(env_cfg)
     policy = policy_factory()
     obs, _ = env.reset(options={"command": tuple(command)})
     policy.reset([env])
-    x0, frames, fell, fall_time = env.data.qpos[:2].copy(), [], False, None
+    x0, yaw0 = env.data.qpos[:2].copy(), float(yaw_of(env.data.qpos[3:7]))
+    frames, xy, fell, fall_time = [], [], False, None
     for k in range(env_cfg.max_steps):
         if push is not None and k == int(round(push[2] / env_cfg.control_dt)):
             env.push(push[:2], 0.1)
         obs, _, term, _, info = env.step(policy.act([env], obs[None])[0])
+        xy.append(env.data.qpos[:2].copy())
         if k % every == 0:
             frames.append(env.render())
         if term:
@@ -490,8 +494,11 @@ def clip(policy_factory, command, *, seconds: float = 6.0, push: tuple[float, fl
             break
     dist = float(np.linalg.norm(env.data.qpos[:2] - x0))
     env.close()
+    xy = np.asarray(xy + [xy[-1]] * (env_cfg.max_steps - len(xy)))  # a fallen robot stays where it fell
+    ref = reference_path(command, env_cfg.max_steps + 1, env_cfg.control_dt, x0, yaw0)[1:]
     return frames, {"fell": fell, "fall_time": fall_time, "distance": dist,
-                    "mean_speed": dist / ((k + 1) * env_cfg.control_dt)}
+                    "mean_speed": dist / ((k + 1) * env_cfg.control_dt),
+                    "tracking_error": float(np.linalg.norm(xy - ref, axis=1).mean())}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -511,7 +518,8 @@ class StudentFactory:
         return StudentBatchPolicy(StudentPolicy.from_checkpoint(self.checkpoint, symmetric=self.symmetric))
 
 
-def _parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, ...]:
+def parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, ...]:
+    """``n`` finite numbers from a flag's text (``"0.5,0,0.2"``), or a ConfigError naming the flag."""
     try:
         vals = tuple(float(v) for v in text.split(sep))
     except ValueError:
@@ -554,9 +562,9 @@ def _scenario_options(args, cfg: EvalConfig) -> dict:
         if args.scenario not in scenarios:
             raise ConfigError(f"{flag}: not used by --scenario {args.scenario}; it applies to {', '.join(scenarios)}")
         if name == "command":
-            value = _parse_floats(flag, value, 3)
+            value = parse_floats(flag, value, 3)
         elif name == "push":
-            value = _parse_floats(flag, value, 2, "@")
+            value = parse_floats(flag, value, 2, "@")
             if value[0] < 0 or not 0 < value[1] < cfg.seconds:
                 raise ConfigError(f"{flag}: {args.push!r}; expected FORCE_N >= 0 @ TIME_S in (0, {cfg.seconds})")
         elif not np.isfinite(value) or value < 0 or (name == "leg_scale" and not 0.8 <= value <= 1.2):

@@ -103,30 +103,3 @@ def token_diagram(cfg: ModelConfig, steps: int = 3, ax=None):
     ax.set_title(f"{cfg.token_layout}, {cfg.alignment}: ā_t = a_(t-1); [M] replaces ā_t where it is missing")
     ax.axis("off")
     return ax
-
-
-def walk_gif(path, seconds: float = 4.0, command=(0.5, 0.0, 0.2), fps: float = 12.5, width: int = 240,
-             height: int = 180):
-    """The README's picture: the teacher (left) and the shipped student (right) on the same command, as a GIF.
-
-    Regenerate with ``make media``. Returns the path.
-    """
-    from pathlib import Path
-
-    import mediapy
-    import numpy as np
-
-    from ntp_lite.evaluate import StudentFactory, clip, teacher_factory
-    from ntp_lite.policy import pretrained_path
-    from ntp_lite.sim import EnvConfig
-
-    env_cfg = EnvConfig(render_width=width, render_height=height)
-    every = max(1, int(round(50 / fps)))
-    views = [clip(f, command, seconds=seconds, env_cfg=env_cfg, every=every)[0]
-             for f in (teacher_factory, StudentFactory(pretrained_path()))]
-    n = min(len(v) for v in views)
-    frames = [np.concatenate([v[i] for v in views], axis=1) for i in range(n)]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mediapy.write_video(path, frames, fps=50 / every, codec="gif")
-    return path
