@@ -1,7 +1,7 @@
 """One row of the student lever table: teacher data -> training -> closed-loop protocol, end to end.
 
-The table: docs/research_log.md, "The student walks: the lever table" (also docs/student_levers.csv); this
-session's rows are in docs/results/levers.jsonl.
+The table: docs/research_log.md, "The student walks: the lever table" (also docs/student_levers.csv); the rows
+measured since 21 December 2026 are lines of docs/results/levers.jsonl (``--table`` prints them by lever and seed).
 
 A row is a JSON spec; every field is optional (defaults: the default preset):
 
