@@ -85,8 +85,8 @@ class ModelConfig(Presets):
         """The paper's model (d 192, 4 layers, 4 heads, concatenated aligned tokens) with context 32, not 16.
 
         Departure from the paper's default, within its own context study (16 / 32 / 48, longer is better): on the
-        kit's data a K = 16 student fell in 81 / 245 protocol episodes, K = 32 in 7 / 245
-        (docs/research_log.md, "The student walks: the lever table"). ``paper()`` keeps 16."""
+        kit's data a K = 16 student fell far more often than a K = 32 one (docs/research_log.md, "The student walks:
+        the lever table"). ``paper()`` keeps 16."""
         return cls(context=32)
 
     @classmethod

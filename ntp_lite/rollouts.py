@@ -138,9 +138,8 @@ class RolloutConfig(Validated):
 
     # the recovery-data mix of the default and paper presets: per episode one noise level (a quarter of the
     # episodes clean), and every episode starts walking from rest at t = 0, as every protocol episode does (the
-    # students fell 2–3 s after a start from rest when only half the data started there; all from rest, they fell in
-    # 0 / 245 protocol episodes at training seeds 0–3: research log, "A recipe at every seed"); see
-    # data_cards/teacher_rollouts.md.
+    # students fell 2–3 s after a start from rest when only half the data started there, and far less with all
+    # from rest: research log, "A recipe at every seed"); see data_cards/teacher_rollouts.md.
     # The data's teacher adapts its step time from the first step (hurry_after_steps = 0): it survives more of the
     # noise (σ 0.05: 32 / 60 falls against 40 / 60) and the episodes it falls in are dropped; the reference teacher
     # of the evaluations keeps the 4-step delay, which never fell from rest (research log, "Starts from rest").

@@ -18,9 +18,7 @@ numbers of the chosen weights are measured on commands the choice did not see.
 
 Opt-in, and not in the main job's recipe (a kit tool; the paper does not say how its checkpoint was chosen): on
 the default preset it trades tracking for falls rather than finding weights that meet both of the kit's targets
-(research log, "Checkpoint selection": at training seeds 1 and 2 the weights it chose fell in none of 100 validation
-episodes but tracked at 2.4-2.7x the teacher, where the final weights fell in 10 of them at 1.7-2.0x; on the
-protocol 3 and 1 / 245 falls at 2.3x and 2.1x, against 33 and 18 / 245 at 1.8x). Also a
+(the weights it chooses fall less but track worse than the final ones: research log, "Checkpoint selection"). Also a
 measuring instrument: every candidate's validation numbers, and each episode's achieved velocities in its
 evaluation folder, show how much weights a few hundred steps apart differ.
 """
