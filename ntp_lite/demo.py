@@ -20,9 +20,8 @@ DEFAULT_COMMAND = (0.5, 0.0, 0.2)
 def demo(video: str | Path, command=DEFAULT_COMMAND, *, seconds: float = 4.0, fps: float = 12.5, width: int = 240,
          height: int = 180, policy: str | Path = "pretrained") -> dict:
     """Write the side-by-side GIF to ``video`` and return {"video", "command", "teacher": …, "student": …}."""
-    import mediapy
-
     from ntp_lite.evaluate import clip, policy_factory, teacher_factory
+    from ntp_lite.notebook import mediapy_module
     from ntp_lite.sim import EnvConfig
 
     if not (np.isfinite(seconds) and 0 < seconds <= 60):
@@ -38,7 +37,7 @@ def demo(video: str | Path, command=DEFAULT_COMMAND, *, seconds: float = 4.0, fp
     frames = [np.concatenate([runs[k][0][i] for k in ("teacher", "student")], axis=1) for i in range(n)]
     video = Path(video)
     video.parent.mkdir(parents=True, exist_ok=True)
-    mediapy.write_video(video, frames, fps=50 / every, codec="gif")
+    mediapy_module().write_video(video, frames, fps=50 / every, codec="gif")
     return {"video": str(video), "command": list(command), "seconds": seconds,
             **{k: {m: what[m] for m in ("tracking_error", "fell", "fall_time", "distance")}
                for k, (_, what) in runs.items()}}

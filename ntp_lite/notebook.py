@@ -65,8 +65,8 @@ def story_data(preset: str | None = None, seed: int = 0, jobs: int = 1) -> dict[
     return {k: Path(v["dataset"]) for k, v in out.items()}
 
 
-def show_video(frames, fps: float = 50.0, **kwargs) -> None:
-    """``mediapy.show_video`` in a notebook, using the ffmpeg binary that imageio-ffmpeg ships when none is on PATH."""
+def mediapy_module():
+    """``mediapy``, set to the ffmpeg binary that imageio-ffmpeg ships when none is on PATH (outside ``make``)."""
     import shutil
 
     import mediapy
@@ -75,7 +75,12 @@ def show_video(frames, fps: float = 50.0, **kwargs) -> None:
         import imageio_ffmpeg
 
         mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
-    mediapy.show_video(frames, fps=fps, **kwargs)
+    return mediapy
+
+
+def show_video(frames, fps: float = 50.0, **kwargs) -> None:
+    """``mediapy.show_video`` in a notebook (:func:`mediapy_module`'s ffmpeg)."""
+    mediapy_module().show_video(frames, fps=fps, **kwargs)
 
 
 def token_diagram(cfg: ModelConfig, steps: int = 3, ax=None):
