@@ -68,6 +68,12 @@ class TeacherConfig(Presets):
     # integrator_limit) never binds. 0.15 keeps a start from rest at a fast command from winding it up to its limit
     # in the first step, while the robot still accelerates (research log, "Starts from rest")
     integrator_step_limit: float = param(0.6, gt=0, unit="m/s")
+    # velocity feed-forward (opt-in; zeros = off): c0 + c1·v + c2·v² + c3·v³ [m/s] added to k_v·v_x in the momentum
+    # target, v the commanded v_x ("command") or the last completed step's mean measured v_x ("measured"). It stands
+    # in for what the integrator settles at in steady state, so the integrator, which no observation window shows,
+    # stays near zero; fitted in docs/research_log.md, "A feed-forward in place of the integrator"
+    velocity_feedforward: tuple[float, float, float, float] = param((0.0, 0.0, 0.0, 0.0), ge=-2, le=2, length=4)
+    feedforward_on: str = param("command", choices=("command", "measured"))
     # heading memory: at each touchdown the heading target becomes ψ ← ψ_measured + heading_memory·(ψ* − ψ_measured)
     # + ω·t_step. 1 (default) keeps ψ* the integral of the commanded yaw rate since reset, the protocol's own
     # reference, which no observation window shows; 0 keeps only what the current step adds, so the target is a
@@ -134,6 +140,7 @@ class Teacher:
         self.d0 = None
         self.integ = 0.0
         self.vx_samples: list[float] = []
+        self.v_last_step = 0.0  # the last completed step's mean measured v_x (feedforward_on="measured")
         self.cmd = np.zeros(3)
         self.steps_taken = 0
         self.prev_sw = None  # last tick's swing-foot target (swing_feedback)
@@ -159,8 +166,10 @@ class Teacher:
         swing = 1 - self.stance
         if s >= 1.0 - 1e-9 or (s > cfg.touchdown_after and feet_on_floor(data, self.idx)[swing]):
             t_step = t - self.t0
+            if self.vx_samples:
+                self.v_last_step = float(np.mean(self.vx_samples))
             if self.vx_samples and t > cfg.integrator_start:
-                vbar = float(np.mean(self.vx_samples))
+                vbar = self.v_last_step
                 step = np.clip(cfg.integrator_gain * (vx - vbar) * t_step, -cfg.integrator_step_limit,
                                cfg.integrator_step_limit)
                 self.integ = float(np.clip(self.integ + step, -cfg.integrator_limit, cfg.integrator_limit))
@@ -199,7 +208,12 @@ class Teacher:
         y_e = Cr * y - Sr / MHw * Lx
         Lx_e = -MHw * Sr * y + Cr * Lx
         C, S = np.cosh(w * T), np.sinh(w * T)
-        Ly_star = M * H * (cfg.velocity_gain * vx + self.integ)
+        ff = 0.0
+        if any(cfg.velocity_feedforward):
+            v = vx if cfg.feedforward_on == "command" else self.v_last_step
+            c0, c1, c2, c3 = cfg.velocity_feedforward
+            ff = c0 + v * (c1 + v * (c2 + v * c3))
+        Ly_star = M * H * (cfg.velocity_gain * vx + ff + self.integ)
         Lx_star = -M * H * vy - sigma * 0.5 * M * H * cfg.step_width * w * S / (1.0 + C)
         ux = x_e - (Ly_star - C * Ly_e) / (MHw * S)
         uy = y_e + (Lx_star - C * Lx_e) / (MHw * S)
@@ -269,7 +283,8 @@ class Teacher:
         targets = targets + tau / self.kp
         targets = np.minimum(np.maximum(targets, self.lo), self.hi)
         info = {"phase": s, "stance": self.stance, "foothold": (ux, uy), "ik_error": ik_err,
-                "integrator": self.integ, "psi_star": self.psi_star, "swing_target": p_sw_star}
+                "integrator": self.integ, "feedforward": ff,
+                "psi_star": self.psi_star, "swing_target": p_sw_star}
         return targets, info
 
     # ------------------------------------------------------------------------------------------------------------

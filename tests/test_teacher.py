@@ -225,7 +225,8 @@ def test_arms_counter_swing_against_the_opposite_leg(env):
 @pytest.mark.parametrize("field, value", [("step_period", 0.0), ("swing_apex", 0.3), ("alip_height", 2.0),
                                           ("step_y_range", (0.5, 0.1)), ("swing_feedback", -1.0),
                                           ("step_hurry", 5.0), ("heading_memory", 1.5),
-                                          ("heading_memory", -0.1)])
+                                          ("heading_memory", -0.1), ("feedforward_on", "integral"),
+                                          ("velocity_feedforward", (0.0, 0.1))])
 def test_bad_teacher_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         TeacherConfig(**{field: value})
@@ -362,3 +363,37 @@ def test_heading_memory_zero_restarts_the_heading_target_from_the_measured_headi
         assert psi_star == pytest.approx(psi + wz * t_step, abs=1e-9)
     integral = touchdowns(TeacherConfig())
     assert max(abs(a[0] - (a[1] + a[3] * a[2])) for a in integral) > 1e-3  # the default carries the lag along
+
+
+def test_velocity_feedforward_follows_the_command_or_the_last_steps_measured_speed(env):
+    """The feed-forward is the cubic of the (slewed) commanded v_x, or with ``feedforward_on="measured"`` of the last
+    completed step's mean measured v_x (c0 during the first step): a function of what a window of observations
+    shows, unlike the integrator it replaces."""
+    coeffs = (-0.03, 0.2, 0.07, 0.25)
+
+    def poly(v):
+        return coeffs[0] + coeffs[1] * v + coeffs[2] * v * v + coeffs[3] * v ** 3
+
+    def walk(on):
+        env.reset(seed=0)
+        teacher = Teacher(env.model, dataclasses.replace(TeacherConfig(), velocity_feedforward=coeffs,
+                                                         feedforward_on=on))
+        teacher.reset(env.data)
+        rows = []
+        for _ in range(60):
+            samples = list(teacher.vx_samples)
+            steps = teacher.steps_taken
+            targets, info = teacher.act(env.data, (0.5, 0.0, 0.0))
+            rows.append((info["feedforward"], teacher.cmd[0], samples, steps, teacher.steps_taken))
+            env.step(targets)
+        return rows
+
+    for ff, vx, _, _, _ in walk("command"):
+        assert ff == pytest.approx(poly(vx), abs=1e-12)
+    measured = walk("measured")
+    assert all(ff == pytest.approx(coeffs[0]) for ff, _, _, _, after in measured if after == 0)
+    switches = [(ff, samples) for ff, _, samples, before, after in measured if after == before + 1]
+    assert len(switches) >= 2
+    for ff, samples in switches:  # on a touchdown tick: the step that just ended
+        assert ff == pytest.approx(poly(float(np.mean(samples))), abs=1e-12)
+    assert TeacherConfig().velocity_feedforward == (0.0, 0.0, 0.0, 0.0)  # off by default
