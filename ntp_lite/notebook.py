@@ -65,6 +65,24 @@ def story_data(preset: str | None = None, seed: int = 0, jobs: int = 1) -> dict[
     return {k: Path(v["dataset"]) for k, v in out.items()}
 
 
+def main_job_dataset(preset: str | None = None, source: str = "teacher", seed: int = 0) -> Path | None:
+    """The ``source`` rollout dataset (``teacher`` or ``model_based``) that ``make reproduce`` (``python -m ntp_lite
+    reproduce --preset P --seed S --out runs/<P>``) wrote, or None where that run has not finished it. Notebooks
+    train on it in place of the story's smaller dataset: the main job's data is what the shipped student saw."""
+    from ntp_lite.config import preset_name, stage_dir
+    from ntp_lite.dataset import DatasetError, open_dataset
+    from ntp_lite.rollouts import RolloutConfig
+
+    preset = preset_name(preset)
+    cfg = RolloutConfig.for_source(source, preset)
+    folder = stage_dir(runs_root() / preset, "rollout", cfg.source, cfg, seed)
+    try:
+        open_dataset(folder)
+    except (DatasetError, FileNotFoundError):
+        return None
+    return folder
+
+
 def mediapy_module():
     """``mediapy``, set to the ffmpeg binary that imageio-ffmpeg ships when none is on PATH (outside ``make``)."""
     import shutil

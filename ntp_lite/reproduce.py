@@ -25,6 +25,8 @@ SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  #
 # (model-based and retargeted). The paper's own recipe, which falls here, is ``python -m ntp_lite study
 # action_free``'s "complete + observation-only" row (docs/research_log.md has both measured).
 STUDENT = (("teacher_rollouts",), {"action_input_noise": 0.3})
+#: ``TrainConfig`` overrides of the two recipes notebook 05 trains: the kit's (``STUDENT``) and the paper's (all data)
+RECIPES = {"kit": STUDENT[1], "paper": {}}
 
 
 def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict], dict]]]:
