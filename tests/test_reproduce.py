@@ -1,6 +1,7 @@
 """The main job's driver: every stage of the tiny preset end to end, with its report."""
 
 import json
+from pathlib import Path
 
 from ntp_lite import reproduce
 from ntp_lite.checkpoint import load_checkpoint
@@ -24,4 +25,8 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
         assert f"| {sc} | " in md, sc
         assert [c["cell"] for c in results[f"scenario_{sc}_teacher"]["cells"]] == [
             c["cell"] for c in results[f"scenario_{sc}_student"]["cells"]]
-    assert all((tmp_path / "run" / f).exists() or f.startswith("/") for f in report["figures"])
+    figures = sorted(Path(f).name for f in report["figures"])
+    assert figures == ["tracking_error.png", "training.png"]  # the training curves and the protocol histogram
+    assert all(Path(f).is_file() and Path(f).stat().st_size > 1000 for f in report["figures"])
+    for f in figures:  # the report shows each
+        assert f"figures/{f}" in md, f
