@@ -17,8 +17,8 @@ from ntp_lite.config import ConfigError
 DEFAULT_COMMAND = (0.5, 0.0, 0.2)
 
 
-def demo(video: str | Path, command=DEFAULT_COMMAND, *, seconds: float = 4.0, fps: float = 12.5, width: int = 240,
-         height: int = 180, policy: str | Path = "pretrained") -> dict:
+def demo(video: str | Path, command=DEFAULT_COMMAND, *, seconds: float = 4.0, fps: float = 12.5, width: int = 360,
+         height: int = 270, policy: str | Path = "pretrained") -> dict:
     """Write the side-by-side GIF to ``video`` and return {"video", "command", "teacher": …, "student": …}."""
     from ntp_lite.evaluate import clip, policy_factory, teacher_factory
     from ntp_lite.notebook import mediapy_module
@@ -34,13 +34,29 @@ def demo(video: str | Path, command=DEFAULT_COMMAND, *, seconds: float = 4.0, fp
     runs = {name: clip(f, command, seconds=seconds, env_cfg=env_cfg, every=every)
             for name, f in (("teacher", teacher_factory), ("student", student))}
     n = min(len(frames) for frames, _ in runs.values())
-    frames = [np.concatenate([runs[k][0][i] for k in ("teacher", "student")], axis=1) for i in range(n)]
+    names = {"teacher": "teacher", "student": "student" if policy != "pretrained" else "shipped student"}
+    cmd = "command {:g} m/s, {:g} m/s, {:g} rad/s".format(*command)
+    frames = [_labelled(np.concatenate([runs[k][0][i] for k in ("teacher", "student")], axis=1),
+                        [(0, names["teacher"]), (width, names["student"]), (0, cmd)]) for i in range(n)]
     video = Path(video)
     video.parent.mkdir(parents=True, exist_ok=True)
     mediapy_module().write_video(video, frames, fps=50 / every, codec="gif")
     return {"video": str(video), "command": list(command), "seconds": seconds,
             **{k: {m: what[m] for m in ("tracking_error", "fell", "fall_time", "distance")}
                for k, (_, what) in runs.items()}}
+
+
+def _labelled(frame: np.ndarray, labels: list[tuple[int, str]]) -> np.ndarray:
+    """The frame with each (x, text) written at the top (names) or, for the last one, the bottom (the command)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    img = Image.fromarray(frame)
+    draw = ImageDraw.Draw(img)
+    font = ImageFont.load_default(size=max(10, frame.shape[0] // 16))
+    for j, (x, text) in enumerate(labels):
+        y = 4 if j < len(labels) - 1 else frame.shape[0] - font.size - 8
+        draw.text((x + 6, y), text, fill=(255, 255, 255), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
+    return np.asarray(img)
 
 
 def add_cli_arguments(parser) -> None:
