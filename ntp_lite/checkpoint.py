@@ -9,6 +9,7 @@ optimizer state. One metadata entry, sorted keys: the same run gives the same by
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from ntp_lite.config import NtpLiteError, atomic_write_bytes
@@ -17,6 +18,14 @@ from ntp_lite.tokens import Normalizer
 
 FORMAT = "ntp_lite.checkpoint/1"
 META_KEY = "ntp_lite"  # the one safetensors metadata entry: JSON with config, stats, step, hash
+
+
+KEPT_NAME = re.compile(r"model_step(\d+)\.safetensors")  # the kept weights' file name; group 1 is the step
+
+
+def kept_checkpoint(workdir: Path, step: int) -> Path:
+    """Where a run keeps the weights of ``step`` (``TrainConfig.keep_checkpoints``); its name matches KEPT_NAME."""
+    return Path(workdir) / f"model_step{step}.safetensors"
 
 
 class CheckpointError(NtpLiteError, ValueError):

@@ -31,9 +31,9 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ntp_lite.checkpoint import KEPT_NAME
 from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, param, stage_dir, write_config_json
 from ntp_lite.evaluate import EvalConfig
-from ntp_lite.train import KEPT_NAME
 
 VALIDATION_SEED = 1_000_000  # validation commands: the protocol's distribution, seed VALIDATION_SEED + run seed
 

@@ -25,7 +25,6 @@ import io
 import json
 import math
 import os
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +33,7 @@ import numpy as np
 import torch
 
 from ntp_lite.checkpoint import FORMAT as CHECKPOINT_FORMAT
-from ntp_lite.checkpoint import read_safetensors, write_safetensors
+from ntp_lite.checkpoint import kept_checkpoint, read_safetensors, write_safetensors
 from ntp_lite.config import (
     ConfigError,
     NtpLiteError,
@@ -331,14 +330,6 @@ def _write_log(path: Path, rows: list[dict]) -> None:
     w.writeheader()
     w.writerows(rows)
     atomic_write_text(path, buf.getvalue())
-
-
-KEPT_NAME = re.compile(r"model_step(\d+)\.safetensors")  # the kept weights' file name; group 1 is the step
-
-
-def kept_checkpoint(workdir: Path, step: int) -> Path:
-    """Where a run keeps the weights of ``step`` (``TrainConfig.keep_checkpoints``); its name matches KEPT_NAME."""
-    return Path(workdir) / f"model_step{step}.safetensors"
 
 
 def _run_files(workdir: Path, cfg: TrainConfig) -> dict:
