@@ -27,7 +27,6 @@ _EXPORTS: dict[str, str] = {
     "rollout": "ntp_lite.rollouts",
     "run_episode": "ntp_lite.rollouts",
     "EvalConfig": "ntp_lite.evaluate",
-    "evaluate": "ntp_lite.evaluate",
     "TeacherPolicy": "ntp_lite.evaluate",
 }
 _EXPORTS.update({name: "ntp_lite.dataset" for name in (
@@ -46,13 +45,15 @@ _EXPORTS.update({name: "ntp_lite.retarget" for name in (
 _EXPORTS.update({"ModelConfig": "ntp_lite.model", "NTPTransformer": "ntp_lite.model",
                  "EpisodeWindows": "ntp_lite.tokens", "Normalizer": "ntp_lite.tokens",
                  "StudentPolicy": "ntp_lite.policy", "load_checkpoint": "ntp_lite.policy",
-                 "TrainConfig": "ntp_lite.train", "train": "ntp_lite.train",
+                 "TrainConfig": "ntp_lite.train",
                  "SelectConfig": "ntp_lite.selection", "select": "ntp_lite.selection"})
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 
-_SUBMODULES = ("suite",)  # ``ntp_lite.suite.load(...)`` without importing dm_control at ``import ntp_lite``
+# ``ntp_lite.suite.load(...)``, ``ntp_lite.train.train(...)`` without importing them at ``import ntp_lite``. No
+# function is exported under a submodule's name: ``ntp_lite.train`` is always the module, whatever was imported first
+_SUBMODULES = ("suite", "train", "evaluate")
 
 
 def __getattr__(name: str):

@@ -10,7 +10,6 @@ configs, in pipeline order, and each names its output folder by ``config.stage_d
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import time
 from collections.abc import Callable
@@ -33,9 +32,8 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
     """(key, stage call) in pipeline order. Each call gets the results so far (the train stage reads the datasets'
     folders, the student's evaluations the checkpoint) and runs one stage's ``run(cfg, out, …)`` with the preset's
     config, as ``python -m ntp_lite STAGE --preset P --seed S --out DIR`` does."""
-    # the modules, by name: the package's top level exports functions of the same names (``train``, ``evaluate``)
-    evaluate, robot, rollouts, train, retarget = (importlib.import_module(f"ntp_lite.{m}") for m in (
-        "evaluate", "robot", "rollouts", "train", "retarget.stage"))
+    from ntp_lite import evaluate, robot, rollouts, train  # the stages load torch / MuJoCo: imported when run
+    from ntp_lite.retarget import stage as retarget
 
     ecfg = for_preset(evaluate.EvalConfig, preset)
     rcfg = for_preset(retarget.RetargetRunConfig, preset)

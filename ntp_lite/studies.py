@@ -26,7 +26,6 @@ Not built: discretised (binned) tokens with a cross-entropy loss, which the pape
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -103,14 +102,11 @@ def rows(study: str) -> list[Row]:
     return table[study]
 
 
-def _module(name: str):
-    # by module name: the package's top level exports functions called ``train`` and ``evaluate``
-    return importlib.import_module(f"ntp_lite.{name}")
-
-
 def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list[str]:
     """The row's dataset folders, built by the rollout / retarget stages where missing."""
-    rollouts, retarget = _module("rollouts"), _module("retarget.stage")
+    from ntp_lite import rollouts  # the stages load torch / MuJoCo: imported when a row runs
+    from ntp_lite.retarget import stage as retarget
+
     paths = []
     for src in row.sources:
         if src in ("teacher", "model_based"):
@@ -130,7 +126,8 @@ def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list
 
 
 def train_config(row: Row, preset: str):
-    train = _module("train")
+    from ntp_lite import train
+
     cfg = for_preset(train.TrainConfig, preset)
     model = dict(row.model)
     size = model.pop("size", None)
@@ -145,7 +142,8 @@ def train_config(row: Row, preset: str):
 
 def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
     """Data -> training -> evaluation of one row; every step cached by its stage."""
-    train, evaluate = _module("train"), _module("evaluate")
+    from ntp_lite import evaluate, train
+
     t0 = time.perf_counter()
     data = datasets(row, preset, seed, out, jobs)
     tr = train.run(train_config(row, preset), out, seed=row.seed, data=data, progress=False)

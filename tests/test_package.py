@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import json
 import re
 import subprocess
@@ -32,8 +34,22 @@ def front_matter(path: Path) -> dict:
 
 
 @pytest.mark.parametrize("name", ntp_lite.__all__)
-def test_every_public_name_resolves(name):
-    assert getattr(ntp_lite, name) is not None
+def test_every_public_name_is_its_defining_modules_own_and_documented(name):
+    obj = getattr(ntp_lite, name)
+    if inspect.isclass(obj) or inspect.isfunction(obj):
+        assert getattr(importlib.import_module(obj.__module__), obj.__qualname__) is obj
+        assert inspect.getdoc(obj), f"ntp_lite.{name} has no docstring"
+    elif name != "__version__":  # the data contract's constants, one home
+        assert getattr(importlib.import_module("ntp_lite.layout"), name) is obj
+
+
+@pytest.mark.parametrize("module", ["train", "evaluate", "suite"])
+def test_a_submodules_name_on_the_package_is_that_submodule(module):
+    """No function is exported under a submodule's name, so ``ntp_lite.train`` means one thing whatever was
+    imported first (a fresh interpreter: nothing imported yet, then after the submodule's own import)."""
+    code = (f"import importlib, ntp_lite; a = ntp_lite.{module}; importlib.import_module('ntp_lite.{module}'); "
+            f"assert a is ntp_lite.{module} is importlib.import_module('ntp_lite.{module}'), a")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
 def test_module_help():
