@@ -93,7 +93,7 @@ class TeacherPolicy:
         self.config = config or TeacherConfig.default()
 
     def reset(self, envs):
-        self.teachers = [Teacher(e.model, self.config) for e in envs]
+        self.teachers = [Teacher(e.model, self.config, e.config.control_dt) for e in envs]
         for t, e in zip(self.teachers, envs, strict=True):
             t.reset(e.data)
 

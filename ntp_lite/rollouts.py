@@ -251,7 +251,7 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     model.geom_solref[floor] = draws.get("floor_solref", list(nominal.floor_solref))
     model.geom_solimp[floor] = draws.get("floor_solimp", [0.9, 0.95, 0.001, 0.5, 2.0])
     tcfg = dataclasses.replace(cfg.teacher, **draws.get("teacher", {}))
-    teacher = Teacher(model, tcfg)
+    teacher = Teacher(model, tcfg, cfg.env.control_dt)
     schedule = draws["schedule"]
     obs, info = env.reset(seed=int(seed % 2**31),
                           options={"command": schedule[0][1:], "joint_offset": draws.get("joint_offset")})

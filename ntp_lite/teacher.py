@@ -33,6 +33,7 @@ import numpy as np
 
 from ntp_lite.config import ConfigError, Presets, param
 from ntp_lite.geometry import rz, yaw_of
+from ntp_lite.layout import ACTION_DIM, FPS
 from ntp_lite.robot import ACTUATED_JOINTS, LEG_ACTUATED, SERVO_GAINS, TARSUS_C0, Indices
 from ntp_lite.sim import feet_on_floor
 
@@ -109,10 +110,14 @@ class TeacherConfig(Presets):
 
 
 class Teacher:
-    """``Teacher(model, config)``; ``reset(data)`` per episode; ``act(data, command) -> (targets, info)``."""
+    """``Teacher(model, config, control_dt)``; ``reset(data)`` per episode; ``act(data, command) -> (targets, info)``
+    once per control tick of ``control_dt`` seconds (the env's ``EnvConfig.control_dt``; default the data contract's
+    1 / FPS)."""
 
-    def __init__(self, model: mujoco.MjModel, config: TeacherConfig | None = None):
-        self.model, self.cfg = model, config or TeacherConfig.default()
+    def __init__(self, model: mujoco.MjModel, config: TeacherConfig | None = None, control_dt: float = 1.0 / FPS):
+        if not control_dt > 0:
+            raise ConfigError(f"Teacher.control_dt: {control_dt!r}; expected a positive tick length [s]")
+        self.model, self.cfg, self.dt = model, config or TeacherConfig.default(), float(control_dt)
         self.idx = Indices.of(model)
         self.scratch = mujoco.MjData(model)
         m = model
@@ -148,8 +153,7 @@ class Teacher:
 
     def _slew(self, command) -> np.ndarray:
         c = np.asarray(command, float)
-        dt = 0.02
-        lim = np.array([self.cfg.slew_linear, self.cfg.slew_linear, self.cfg.slew_yaw]) * dt
+        lim = np.array([self.cfg.slew_linear, self.cfg.slew_linear, self.cfg.slew_yaw]) * self.dt
         self.cmd = self.cmd + np.clip(c - self.cmd, -lim, lim)
         return self.cmd
 
@@ -221,7 +225,7 @@ class Teacher:
         uy_side = -sigma * uy  # > 0: on the swing foot's own side
         excess = max(uy_side - hi, lo - uy_side, abs(ux) - cfg.max_step_x, 0.0)
         hurry = cfg.step_hurry if excess > 0 and self.steps_taken >= cfg.hurry_after_steps else 0.0
-        self.phase = s + 0.02 / T * (1.0 + hurry)  # the clock for the next tick
+        self.phase = s + self.dt / T * (1.0 + hurry)  # the clock for the next tick
         wanted = np.array([ux, uy])
         ux = _clip(float(ux), -cfg.max_step_x, cfg.max_step_x)
         uy = -sigma * _clip(abs(float(uy)), lo, hi) if np.sign(uy) == -sigma else -sigma * lo
@@ -253,7 +257,7 @@ class Teacher:
         q_leg, ik_err = self._ik(data, base, base_quat, targets_pose)
 
         # --- 3.10 feed-forward folded into targets ---------------------------------------------------------------
-        tau = np.zeros(20)
+        tau = np.zeros(ACTION_DIM)
         alpha = min(1.0, s / cfg.knee_ff_ramp)
         knee_g = [self._knee_gravity(data, k) for k in (0, 1)]
         st_off, sw_off = 6 * self.stance, 6 * swing

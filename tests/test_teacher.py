@@ -397,3 +397,10 @@ def test_velocity_feedforward_follows_the_command_or_the_last_steps_measured_spe
     for ff, samples in switches:  # on a touchdown tick: the step that just ended
         assert ff == pytest.approx(poly(float(np.mean(samples))), abs=1e-12)
     assert TeacherConfig().velocity_feedforward == (0.0, 0.0, 0.0, 0.0)  # off by default
+
+
+def test_teacher_tick_comes_from_the_env_and_a_bad_one_is_named(env):
+    """The gait clock and the command slew advance by the env's control tick, not a literal."""
+    assert Teacher(env.model).dt == env.config.control_dt == 0.02
+    with pytest.raises(ConfigError, match="control_dt"):
+        Teacher(env.model, control_dt=0.0)
