@@ -380,16 +380,19 @@ class KVCache:
                    [torch.zeros(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)], 0)
 
 
-def masked_mse(pred: torch.Tensor, targets: torch.Tensor, loss_mask: torch.Tensor | None) -> torch.Tensor:
-    """Paper eq. 3 with masking: mean of (pred - target)^2 over the elements whose mask is 1.
+def masked_sq(pred: torch.Tensor, targets: torch.Tensor, loss_mask: torch.Tensor) -> torch.Tensor:
+    """(pred - target)^2 where the mask is true, exactly 0 elsewhere: the kit's one masked loss term (training,
+    validation and :func:`masked_mse` sum it). Masked elements contribute zero loss and zero gradient: they are
+    selected away, not weighted by 0, so a NaN or a huge value there cannot leak in."""
+    zero = torch.zeros((), dtype=pred.dtype, device=pred.device)
+    return torch.where(loss_mask.bool(), pred - targets, zero).pow(2)
 
-    Masked elements contribute exactly zero loss and zero gradient (they are selected away, not weighted by 0,
-    so a NaN or a huge value there cannot leak in)."""
+
+def masked_mse(pred: torch.Tensor, targets: torch.Tensor, loss_mask: torch.Tensor | None) -> torch.Tensor:
+    """Paper eq. 3 with masking: mean of (pred - target)^2 over the elements whose mask is 1 (:func:`masked_sq`)."""
     if loss_mask is None:
         return F.mse_loss(pred, targets)
-    m = loss_mask.bool()
-    diff = torch.where(m, pred - targets, torch.zeros((), dtype=pred.dtype, device=pred.device))
-    return diff.pow(2).sum() / m.sum().clamp_min(1)
+    return masked_sq(pred, targets, loss_mask).sum() / loss_mask.bool().sum().clamp_min(1)
 
 
 def parameter_count(cfg: ModelConfig) -> int:

@@ -31,7 +31,7 @@ import torch
 from ntp_lite.config import NtpLiteError
 from ntp_lite.dataset import Episode, compute_stats
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS, TASKS
-from ntp_lite.model import ModelConfig, ModelError
+from ntp_lite.model import ModelConfig, ModelError, masked_sq
 
 STD_FLOOR = 1e-2  # a feature constant in the training data (e.g. a lateral command of 0) is not blown up
 
@@ -234,7 +234,7 @@ def split_prediction(pred: torch.Tensor, cfg: ModelConfig) -> tuple[torch.Tensor
 def prediction_errors(pred: torch.Tensor, batch: Batch, cfg: ModelConfig) -> dict[str, torch.Tensor]:
     """Sums for the paper's prediction error: squared errors and counts per modality over the loss mask."""
     m = cfg.obs_dim
-    sq = (pred - batch.targets).pow(2) * batch.loss_mask
+    sq = masked_sq(pred, batch.targets, batch.loss_mask)
     mask = batch.loss_mask
     return {"state_sq": sq[..., :m].sum(), "state_n": mask[..., :m].sum(),
             "action_sq": sq[..., m:].sum(), "action_n": mask[..., m:].sum()}

@@ -48,7 +48,7 @@ from ntp_lite.config import (
     write_config_json,
 )
 from ntp_lite.layout import mirror_action, mirror_obs
-from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
+from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse, masked_sq
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -415,9 +415,8 @@ def train_step(model: NTPTransformer, opt: torch.optim.Optimizer, batch: Batch, 
     The loss is the masked mean of paper eq. 3 over the whole global batch, whatever the process count: the
     squared errors are summed here and divided by the all-reduced count; gradients are all-reduced (summed)."""
     pred, _ = model(*batch.inputs())
-    m = batch.loss_mask
-    sq = torch.where(m, pred - batch.targets, torch.zeros((), device=pred.device)).pow(2).sum()
-    count = _all_reduce(m.sum().to(torch.float32), world).clamp_min(1)
+    sq = masked_sq(pred, batch.targets, batch.loss_mask).sum()
+    count = _all_reduce(batch.loss_mask.sum().to(torch.float32), world).clamp_min(1)
     loss = sq / count
     opt.zero_grad(set_to_none=True)
     loss.backward()
