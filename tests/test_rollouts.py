@@ -545,12 +545,11 @@ def test_notebooks_find_the_main_jobs_teacher_dataset_only_once_it_is_written(tm
     """Notebook 05 trains on ``make reproduce``'s teacher dataset where that run wrote it (same config, same seed,
     ``runs/<preset>``), and falls back to its own smaller story data otherwise."""
     from ntp_lite.notebook import main_job_dataset
+    from ntp_lite.rollouts import run as rollout_stage
 
     monkeypatch.chdir(tmp_path)  # outside a checkout: runs/ under the working directory
     assert main_job_dataset("tiny", "teacher", 0) is None
     cfg = RolloutConfig.for_source("teacher", "tiny")
-    from ntp_lite.rollouts import run as rollout_stage
-
     written = rollout_stage(cfg, tmp_path / "runs" / "tiny", seed=0, progress=False)["dataset"]
     assert main_job_dataset("tiny", "teacher", 0) == Path(written)
     assert main_job_dataset("tiny", "teacher", 1) is None  # another seed: another dataset

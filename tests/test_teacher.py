@@ -402,5 +402,15 @@ def test_velocity_feedforward_follows_the_command_or_the_last_steps_measured_spe
 def test_teacher_tick_comes_from_the_env_and_a_bad_one_is_named(env):
     """The gait clock and the command slew advance by the env's control tick, not a literal."""
     assert Teacher(env.model).dt == env.config.control_dt == 0.02
+
+    def first_tick(dt):
+        env.reset(seed=0)
+        teacher = Teacher(env.model, control_dt=dt)
+        teacher.reset(env.data)
+        teacher.act(env.data, (1.0, 0.0, 1.0))  # beyond one tick's slew at either dt
+        return teacher.phase, teacher.cmd.copy()
+
+    (p1, c1), (p2, c2) = first_tick(0.02), first_tick(0.04)
+    assert p2 == pytest.approx(2 * p1) and np.allclose(c2, 2 * c1)  # clock and slew scale with the tick
     with pytest.raises(ConfigError, match="control_dt"):
         Teacher(env.model, control_dt=0.0)
