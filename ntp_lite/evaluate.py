@@ -36,7 +36,17 @@ import mujoco
 import numpy as np
 import pandas as pd
 
-from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, param, stage_dir
+from ntp_lite.config import (
+    ConfigError,
+    Presets,
+    Validated,
+    atomic_write_text,
+    config_hash,
+    for_preset,
+    param,
+    stage_dir,
+    to_dict,
+)
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
@@ -118,6 +128,61 @@ class StudentBatchPolicy:
 
     def keep(self, mask):
         self.student.keep(mask)
+
+
+@dataclass(frozen=True)
+class CommandFeedback(Validated):
+    """The outer loop :class:`FeedbackPolicy` closes around a student (opt-in; a DEPARTURE from the paper).
+
+    Rule: ``c_obs ← c + clip(g · e, ±limit)`` on the command field of the student's observation, where ``e`` is the
+    robot's error to the path its command implies — the planar position error in the robot's heading frame and the
+    heading error, against x*(t), ψ*(t) integrated from the start pose over the env's filtered command (x* advances
+    along ψ*). Why: a student sees no base velocity and no position (its observation is proprioception), and each
+    set of weights walks with a velocity bias of its own that nothing in its window corrects; the teacher corrects
+    the same error with its velocity integrator and its heading target ψ*. The loop uses the simulator's base pose,
+    as the teacher does (on a robot: its state estimator's). The gains and limits were chosen on 10 protocol-like
+    episodes of the shipped weights; the limits keep the corrected command near the teacher data's range (research
+    log, "Command feedback")."""
+
+    gain_xy: float = param(0.3, ge=0, unit="1/s")  # forward and sideways [m/s per m]
+    gain_yaw: float = param(2.0, ge=0, unit="1/s")  # yaw rate [rad/s per rad]
+    limit_xy: float = param(0.15, ge=0, unit="m/s")  # the largest correction of vx and of vy
+    limit_yaw: float = param(0.25, ge=0, unit="rad/s")  # the largest correction of the yaw rate
+
+
+class FeedbackPolicy:
+    """A batch policy whose observations' command field :class:`CommandFeedback` corrects before ``inner`` acts."""
+
+    def __init__(self, inner: BatchPolicy, config: CommandFeedback | None = None):
+        self.inner, self.config = inner, config or CommandFeedback()
+        c = self.config
+        self._gain = np.array([c.gain_xy, c.gain_xy, c.gain_yaw])
+        self._limit = np.array([c.limit_xy, c.limit_xy, c.limit_yaw])
+
+    def reset(self, envs):
+        self.inner.reset(envs)
+        self.x_ref = np.stack([e.data.qpos[0:2] for e in envs]).astype(float)
+        self.psi_ref = np.array([float(yaw_of(e.data.qpos[3:7])) for e in envs])
+
+    def act(self, envs, obs):
+        cmd = np.stack([e.command for e in envs])
+        xy = np.stack([e.data.qpos[0:2] for e in envs])
+        psi = np.array([float(yaw_of(e.data.qpos[3:7])) for e in envs])
+        dt = envs[0].config.control_dt
+        c, s = np.cos(self.psi_ref), np.sin(self.psi_ref)  # x* advances along ψ*, then ψ* turns
+        self.x_ref += dt * np.stack([c * cmd[:, 0] - s * cmd[:, 1], s * cmd[:, 0] + c * cmd[:, 1]], axis=1)
+        self.psi_ref += dt * cmd[:, 2]
+        d = self.x_ref - xy
+        c, s = np.cos(psi), np.sin(psi)
+        err = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1],
+                        np.angle(np.exp(1j * (self.psi_ref - psi)))], axis=1)
+        obs = np.array(obs, np.float32, copy=True)
+        obs[:, OBS_FIELDS["command"]] += np.clip(self._gain * err, -self._limit, self._limit).astype(np.float32)
+        return self.inner.act(envs, obs)
+
+    def keep(self, mask):
+        self.inner.keep(mask)
+        self.x_ref, self.psi_ref = self.x_ref[mask], self.psi_ref[mask]
 
 
 def sample_commands(cfg: EvalConfig, seed: int) -> np.ndarray:
@@ -509,13 +574,14 @@ def teacher_factory():
 class StudentFactory:
     """Picklable factory that loads a student checkpoint in each worker."""
 
-    def __init__(self, checkpoint: str | Path, symmetric: bool = False):
-        self.checkpoint, self.symmetric = str(checkpoint), bool(symmetric)
+    def __init__(self, checkpoint: str | Path, symmetric: bool = False, feedback: CommandFeedback | None = None):
+        self.checkpoint, self.symmetric, self.feedback = str(checkpoint), bool(symmetric), feedback
 
     def __call__(self):
         from ntp_lite.policy import StudentPolicy
 
-        return StudentBatchPolicy(StudentPolicy.from_checkpoint(self.checkpoint, symmetric=self.symmetric))
+        policy = StudentBatchPolicy(StudentPolicy.from_checkpoint(self.checkpoint, symmetric=self.symmetric))
+        return policy if self.feedback is None else FeedbackPolicy(policy, self.feedback)
 
 
 def parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, ...]:
@@ -546,6 +612,9 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--symmetric", action="store_true",
                         help="student only, opt-in, not the paper's: run it mirror-symmetrised (StudentPolicy "
                              "symmetric=True: the mean of its action and its mirror image's)")
+    parser.add_argument("--command-feedback", action="store_true",
+                        help="student only, opt-in, not the paper's: correct the command it sees by its measured "
+                             "error to the commanded path (CommandFeedback's gains and limits)")
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
 
 
@@ -573,13 +642,15 @@ def _scenario_options(args, cfg: EvalConfig) -> dict:
     return opts
 
 
-def policy_factory(policy: str | Path, symmetric: bool = False):
+def policy_factory(policy: str | Path, symmetric: bool = False, feedback: CommandFeedback | None = None):
     """``policy`` ("teacher", "pretrained" or a checkpoint) -> (picklable factory, name, id for the output folder).
     A missing or corrupt checkpoint fails here, naming it, before any worker starts. ``symmetric``: the student
-    mirror-symmetrised (``StudentPolicy(symmetric=True)``)."""
+    mirror-symmetrised (``StudentPolicy(symmetric=True)``); ``feedback``: its command corrected by
+    :class:`CommandFeedback`."""
     if str(policy) == "teacher":
-        if symmetric:
-            raise ConfigError("--symmetric: applies to a student policy, not to 'teacher'")
+        for flag, on in (("--symmetric", symmetric), ("--command-feedback", feedback is not None)):
+            if on:
+                raise ConfigError(f"{flag}: applies to a student policy, not to 'teacher'")
         return teacher_factory, "teacher", "teacher"
     import hashlib
 
@@ -596,24 +667,29 @@ def policy_factory(policy: str | Path, symmetric: bool = False):
     load_checkpoint(ckpt)
     weights = ckpt if ckpt.is_file() else ckpt / "model.safetensors"
     digest = hashlib.sha256(weights.read_bytes()).hexdigest()
-    suffix = ("-symmetric", ":symmetric") if symmetric else ("", "")
-    return StudentFactory(ckpt, symmetric), name + suffix[0], digest + suffix[1]
+    if symmetric:
+        name, digest = name + "-symmetric", digest + ":symmetric"
+    if feedback is not None:
+        name, digest = name + "-feedback", digest + ":feedback:" + config_hash(feedback)
+    return StudentFactory(ckpt, symmetric, feedback), name, digest
 
 
 def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, policy: str | Path = "teacher",
-        scenario: str = "protocol", symmetric: bool = False, **options) -> dict:
+        scenario: str = "protocol", symmetric: bool = False, feedback: CommandFeedback | None = None,
+        **options) -> dict:
     """The ``evaluate`` stage: one scenario for one policy ("teacher", "pretrained" or a checkpoint), written under
     ``out/eval/<policy>-<scenario>-<hash of cfg, scenario, options, seed, policy weights>/``: ``episodes.csv`` (one
     row per episode; gait numbers for ``gait``), ``metrics.json`` and, for the protocol, ``errors.npz``. Returns the
     CLI's metrics; an evaluation already in its folder is returned as it is (``"reused": True``)."""
-    factory, name, policy_id = policy_factory(policy, symmetric)
+    factory, name, policy_id = policy_factory(policy, symmetric, feedback)
     folder = stage_dir(out, "evaluate", f"{name}-{scenario}", cfg, scenario, options, seed, policy_id)
     if (folder / "metrics.json").is_file():  # this exact evaluation is done: a rerun is free
         return {**json.loads((folder / "metrics.json").read_text()), "reused": True}
     res = evaluate(factory, cfg, seed=seed, jobs=jobs, scenario=scenario, **options)
     folder.mkdir(parents=True, exist_ok=True)
     metrics = {**res.summary(cfg.bootstrap, seed), "policy": str(policy), "scenario": scenario,
-               **({"symmetric": True} if symmetric else {})}
+               **({"symmetric": True} if symmetric else {}),
+               **({"command_feedback": to_dict(feedback)} if feedback is not None else {})}
     if scenario == "protocol":
         np.savez(folder / "errors.npz", commands=res.commands, errors=res.errors, fell=res.fell)
         metrics["errors"] = str(folder / "errors.npz")
@@ -638,4 +714,4 @@ def run_cli(args) -> dict:
         cfg = dataclasses.replace(cfg, **{"episodes" if args.scenario == "protocol" else "repeats": args.episodes})
     options = _scenario_options(args, cfg)
     return run(cfg, args.out, seed=args.seed, jobs=args.jobs, policy=args.policy, scenario=args.scenario,
-               symmetric=args.symmetric, **options)
+               symmetric=args.symmetric, feedback=CommandFeedback() if args.command_feedback else None, **options)

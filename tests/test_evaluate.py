@@ -258,8 +258,55 @@ def test_cli_scenario_prints_cells_and_writes_the_table(tmp_path, capsys):
                                          (["--scenario", "legs", "--leg-scale", "2"], "--leg-scale"),
                                          (["--scenario", "command", "--command", "1,2"], "--command"),
                                          (["--episodes", "0"], "--episodes"),
-                                         (["--symmetric"], "--symmetric")])
+                                         (["--symmetric"], "--symmetric"),
+                                         (["--command-feedback"], "--command-feedback")])
 def test_bad_scenario_flags_name_the_flag(tmp_path, argv, named):
     with pytest.raises(ConfigError, match=named):
         cli.main(["evaluate", "--preset", "tiny", "--policy", "teacher", *argv, "--out", str(tmp_path)])
     assert not (tmp_path / "eval").exists()
+
+
+def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_the_commanded_path():
+    """A robot that stands while told to walk lags its path: the policy inside sees its forward command raised by
+    gain · lag, capped at the limit; a robot turned off its heading sees a yaw-rate correction toward it, and one
+    on its path sees the command unchanged. ``keep`` carries each remaining env's state on."""
+    from ntp_lite.evaluate import CommandFeedback, FeedbackPolicy
+    from ntp_lite.geometry import yaw_of
+    from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
+    from ntp_lite.sim import DigitEnv
+
+    class Seen:
+        def reset(self, envs):
+            self.commands = []
+
+        def act(self, envs, obs):
+            self.commands.append(obs[:, OBS_FIELDS["command"]].copy())
+            return np.zeros((len(envs), ACTION_DIM), np.float32)
+
+        def keep(self, mask):
+            pass
+
+    envs = [DigitEnv(EnvConfig.default()) for _ in range(3)]
+    obs = np.stack([e.reset(options={"command": cmd, "command_settled": True})[0]
+                    for e, cmd in zip(envs, [(0.5, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)], strict=True)])
+    fb = CommandFeedback(gain_xy=0.3, gain_yaw=2.0, limit_xy=0.15, limit_yaw=0.25)
+    policy = FeedbackPolicy(Seen(), fb)
+    policy.reset(envs)
+    # env 2 stands turned by +0.05 rad against its heading target (set after reset)
+    q = envs[2].data.qpos
+    yaw = float(yaw_of(q[3:7])) + 0.05
+    q[3:7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+    dt = envs[0].config.control_dt
+    for k in range(1, 61):  # the robots do not move: the envs are never stepped
+        policy.act(envs, obs)
+        seen = policy.inner.commands[-1]
+        lag = 0.5 * k * dt  # env 0's path error [m], straight ahead
+        assert seen[0, 0] == pytest.approx(0.5 + min(0.3 * lag, 0.15), abs=1e-5)
+        assert seen[0, 1:] == pytest.approx([0.0, 0.0], abs=1e-5)
+        assert seen[1] == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
+        assert seen[2, 2] == pytest.approx(-min(2.0 * 0.05, 0.25), abs=1e-4) and abs(seen[2, 0]) < 1e-5
+    policy.keep(np.array([True, False, True]))
+    policy.act([envs[0], envs[2]], obs[[0, 2]])
+    assert policy.inner.commands[-1][:, 0] == pytest.approx([0.65, 0.0], abs=1e-5)
+    with pytest.raises(ConfigError, match="CommandFeedback.gain_xy"):
+        CommandFeedback(gain_xy=-1.0)

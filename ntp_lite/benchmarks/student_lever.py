@@ -16,7 +16,9 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
 * ``dagger``: ``{"rounds": N, "episodes": M}`` adds N DAgger rounds (``ntp_lite.dagger``, departs from the paper)
   whose shadow teacher is the data's teacher;
 * ``eval_episodes``: protocol episodes (default 245), seed 0, the same paired commands as
-  ``python -m ntp_lite evaluate --policy teacher``.
+  ``python -m ntp_lite evaluate --policy teacher``;
+* ``feedback``: ``CommandFeedback`` overrides (``{}`` for its defaults): the student is evaluated inside the command
+  feedback loop (``ntp_lite.evaluate.FeedbackPolicy``, departs from the paper); the training is the same as without.
 
 Data and checkpoints are cached under ``--out`` (a rerun resumes; the data is shared by every row with the same data
 spec, each training config gets its own ``train-<hash>`` folder, ``eval-<hash>.npz`` and ``row-<hash>.json``), and the
@@ -40,7 +42,7 @@ from ntp_lite.config import atomic_write_text, config_hash
 from ntp_lite.dagger import DaggerConfig
 from ntp_lite.dagger import run as dagger_run
 from ntp_lite.dataset import open_dataset
-from ntp_lite.evaluate import EvalConfig, StudentFactory, evaluate
+from ntp_lite.evaluate import CommandFeedback, EvalConfig, StudentFactory, evaluate
 from ntp_lite.rollouts import RolloutConfig, rollout
 from ntp_lite.train import TrainConfig, train
 
@@ -73,7 +75,10 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     else:
         tr = train(tcfg, [open_dataset(out / "data")], out / f"train-{run_id}", progress=False)
     ecfg = dataclasses.replace(EvalConfig.default(), episodes=spec.get("eval_episodes", 245))
-    res = evaluate(StudentFactory(tr.checkpoint), ecfg, seed=0, jobs=jobs)
+    feedback = CommandFeedback(**spec["feedback"]) if "feedback" in spec else None
+    if feedback is not None:
+        run_id += f"-feedback-{config_hash(feedback)}"
+    res = evaluate(StudentFactory(tr.checkpoint, feedback=feedback), ecfg, seed=0, jobs=jobs)
     np.savez(out / f"eval-{run_id}.npz", commands=res.commands, errors=res.errors, fell=res.fell,
              fall_time=res.fall_time)
     alive = ~res.fell
