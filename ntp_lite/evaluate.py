@@ -50,6 +50,7 @@ from ntp_lite.config import (
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
+from ntp_lite.rollouts import CommandRange
 from ntp_lite.sim import DigitEnv, EnvConfig, feet_on_floor
 from ntp_lite.teacher import Teacher, TeacherConfig
 
@@ -137,17 +138,22 @@ class CommandFeedback(Validated):
     Rule: ``c_obs ← c + clip(g · e, ±limit)`` on the command field of the student's observation, where ``e`` is the
     robot's error to the path its command implies — the planar position error in the robot's heading frame and the
     heading error, against x*(t), ψ*(t) integrated from the start pose over the env's filtered command (x* advances
-    along ψ*). Why: a student sees no base velocity and no position (its observation is proprioception), and each
-    set of weights walks with a velocity bias of its own that nothing in its window corrects; the teacher corrects
-    the same error with its velocity integrator and its heading target ψ*. The loop uses the simulator's base pose,
-    as the teacher does (on a robot: its state estimator's). The gains and limits were chosen on 10 protocol-like
-    episodes of the shipped weights; the limits keep the corrected command near the teacher data's range (research
-    log, "Command feedback")."""
+    along ψ*). The correction is ramped in from ``start_s`` over ``ramp_s`` (a start from rest is where students
+    fall, and the first second's lag is the stand-still before the first step), and it never takes the command out
+    of ``envelope``, the command range of the teacher data the student learnt from (on an axis already outside it
+    the correction is zero). Why: a student sees no base velocity and no position (its observation is
+    proprioception), and each set of weights walks with a velocity bias of its own that nothing in its window
+    corrects; the teacher corrects the same error with its velocity integrator and its heading target ψ*. The loop
+    uses the simulator's base pose, as the teacher does (on a robot: its state estimator's). The gains and limits
+    were chosen on 10 protocol-like episodes of the shipped weights (research log, "Command feedback")."""
 
     gain_xy: float = param(0.3, ge=0, unit="1/s")  # forward and sideways [m/s per m]
     gain_yaw: float = param(2.0, ge=0, unit="1/s")  # yaw rate [rad/s per rad]
     limit_xy: float = param(0.15, ge=0, unit="m/s")  # the largest correction of vx and of vy
     limit_yaw: float = param(0.25, ge=0, unit="rad/s")  # the largest correction of the yaw rate
+    start_s: float = param(1.0, ge=0, unit="s")  # no correction before this time into the episode
+    ramp_s: float = param(2.0, ge=0, unit="s")  # then the correction's share grows linearly to 1 over this time
+    envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed
 
 
 class FeedbackPolicy:
@@ -161,6 +167,7 @@ class FeedbackPolicy:
 
     def reset(self, envs):
         self.inner.reset(envs)
+        self.ticks = np.zeros(len(envs))
         self.x_ref = np.stack([e.data.qpos[0:2] for e in envs]).astype(float)
         self.psi_ref = np.array([float(yaw_of(e.data.qpos[3:7])) for e in envs])
 
@@ -176,13 +183,24 @@ class FeedbackPolicy:
         c, s = np.cos(psi), np.sin(psi)
         err = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1],
                         np.angle(np.exp(1j * (self.psi_ref - psi)))], axis=1)
+        f = self.config
+        share = np.clip((self.ticks * dt - f.start_s) / f.ramp_s, 0, 1) if f.ramp_s > 0 else \
+            (self.ticks * dt >= f.start_s).astype(float)
+        self.ticks += 1
+        corr = share[:, None] * np.clip(self._gain * err, -self._limit, self._limit)
         obs = np.array(obs, np.float32, copy=True)
-        obs[:, OBS_FIELDS["command"]] += np.clip(self._gain * err, -self._limit, self._limit).astype(np.float32)
+        seen = obs[:, OBS_FIELDS["command"]].astype(float)
+        lo, hi = np.tile(f.envelope.lo, (len(envs), 1)), np.tile(f.envelope.hi, (len(envs), 1))
+        fast = np.abs(seen[:, 0] + corr[:, 0]) > f.envelope.fast_speed  # the yaw cap at speed
+        lo[fast, 2] = np.maximum(lo[fast, 2], -f.envelope.yaw_limit_fast)
+        hi[fast, 2] = np.minimum(hi[fast, 2], f.envelope.yaw_limit_fast)
+        corr = np.clip(corr, np.minimum(lo - seen, 0), np.maximum(hi - seen, 0))
+        obs[:, OBS_FIELDS["command"]] = (seen + corr).astype(np.float32)
         return self.inner.act(envs, obs)
 
     def keep(self, mask):
         self.inner.keep(mask)
-        self.x_ref, self.psi_ref = self.x_ref[mask], self.psi_ref[mask]
+        self.ticks, self.x_ref, self.psi_ref = self.ticks[mask], self.x_ref[mask], self.psi_ref[mask]
 
 
 def sample_commands(cfg: EvalConfig, seed: int) -> np.ndarray:

@@ -48,8 +48,8 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
         return lambda r: train.run(for_preset(train.TrainConfig, preset).replace(**overrides), out, seed=seed,
                                    data=[r[k]["dataset"] for k in data])
 
-    def evaluation(who, scenario="protocol"):  # who: "teacher" or "student"
-        return lambda r: evaluate.run(ecfg, out, seed=seed, jobs=2, scenario=scenario,
+    def evaluation(who, scenario="protocol", feedback=None):  # who: "teacher" or "student"
+        return lambda r: evaluate.run(ecfg, out, seed=seed, jobs=2, scenario=scenario, feedback=feedback,
                                       policy="teacher" if who == "teacher" else r["train"]["checkpoint"])
 
     return [
@@ -60,6 +60,8 @@ def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict],
         ("evaluate_teacher", evaluation("teacher")),
         ("train", training(*STUDENT)),
         ("evaluate_student", evaluation("student")),
+        # the same student inside the command-feedback loop (a departure, labelled in its row of the report)
+        ("evaluate_student_feedback", evaluation("student", feedback=evaluate.CommandFeedback())),
         *((f"scenario_{sc}_{who}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "student")),
     ]
 
@@ -94,6 +96,9 @@ _ROWS = [
     ("evaluate_student", "tracking_error_mean", "student tracking error [m] (kit recipe: teacher data, "
      "input-action noise 0.3 — a departure)", "0.299 (align, concat)"),
     ("evaluate_student", "fall_rate", "student fall rate (protocol)", "—"),
+    ("evaluate_student_feedback", "tracking_error_mean", "the same student with command feedback [m] (its command "
+     "corrected by its measured path error — a departure)", "0.299 (no feedback)"),
+    ("evaluate_student_feedback", "fall_rate", "the same student with command feedback: fall rate", "—"),
     ("evaluate_teacher", "speed_response_slope", "teacher speed response: slope of achieved on commanded v_x", "1"),
     ("evaluate_student", "speed_response_slope", "student speed response: slope of achieved on commanded v_x", "1"),
 ]

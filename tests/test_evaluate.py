@@ -269,7 +269,8 @@ def test_bad_scenario_flags_name_the_flag(tmp_path, argv, named):
 def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_the_commanded_path():
     """A robot that stands while told to walk lags its path: the policy inside sees its forward command raised by
     gain · lag, capped at the limit; a robot turned off its heading sees a yaw-rate correction toward it, and one
-    on its path sees the command unchanged. ``keep`` carries each remaining env's state on."""
+    on its path sees the command unchanged. The correction ramps in after ``start_s`` and never leaves the data's
+    command envelope; ``keep`` carries each remaining env's state on."""
     from ntp_lite.evaluate import CommandFeedback, FeedbackPolicy
     from ntp_lite.geometry import yaw_of
     from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
@@ -286,27 +287,41 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
         def keep(self, mask):
             pass
 
-    envs = [DigitEnv(EnvConfig.default()) for _ in range(3)]
-    obs = np.stack([e.reset(options={"command": cmd, "command_settled": True})[0]
-                    for e, cmd in zip(envs, [(0.5, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)], strict=True)])
-    fb = CommandFeedback(gain_xy=0.3, gain_yaw=2.0, limit_xy=0.15, limit_yaw=0.25)
-    policy = FeedbackPolicy(Seen(), fb)
-    policy.reset(envs)
-    # env 2 stands turned by +0.05 rad against its heading target (set after reset)
-    q = envs[2].data.qpos
-    yaw = float(yaw_of(q[3:7])) + 0.05
-    q[3:7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
-    dt = envs[0].config.control_dt
-    for k in range(1, 61):  # the robots do not move: the envs are never stepped
-        policy.act(envs, obs)
-        seen = policy.inner.commands[-1]
-        lag = 0.5 * k * dt  # env 0's path error [m], straight ahead
-        assert seen[0, 0] == pytest.approx(0.5 + min(0.3 * lag, 0.15), abs=1e-5)
-        assert seen[0, 1:] == pytest.approx([0.0, 0.0], abs=1e-5)
-        assert seen[1] == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
-        assert seen[2, 2] == pytest.approx(-min(2.0 * 0.05, 0.25), abs=1e-4) and abs(seen[2, 0]) < 1e-5
+    def standing(commands, feedback, turn=0.0):
+        """The command each env's policy saw at every tick while the robots stand (the envs are never stepped)."""
+        envs = [DigitEnv(EnvConfig.default()) for _ in commands]
+        obs = np.stack([e.reset(options={"command": c, "command_settled": True})[0] for e, c in zip(envs, commands,
+                                                                                                   strict=True)])
+        policy = FeedbackPolicy(Seen(), feedback)
+        policy.reset(envs)
+        q = envs[-1].data.qpos  # the last env stands turned by ``turn`` against its heading target
+        yaw = float(yaw_of(q[3:7])) + turn
+        q[3:7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        for _ in range(60):
+            policy.act(envs, obs)
+        return policy, envs, obs, np.array(policy.inner.commands)  # (ticks, envs, 3)
+
+    dt = EnvConfig.default().control_dt
+    now = CommandFeedback(gain_xy=0.3, gain_yaw=2.0, limit_xy=0.15, limit_yaw=0.25, start_s=0.0, ramp_s=0.0)
+    policy, envs, obs, seen = standing([(0.5, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)], now, turn=0.05)
+    for k in range(60):
+        lag = 0.5 * (k + 1) * dt  # env 0's path error [m], straight ahead
+        assert seen[k, 0, 0] == pytest.approx(0.5 + min(0.3 * lag, 0.15), abs=1e-5)
+        assert seen[k, 0, 1:] == pytest.approx([0.0, 0.0], abs=1e-5)
+        assert seen[k, 1] == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
+        assert seen[k, 2, 2] == pytest.approx(-min(2.0 * 0.05, 0.25), abs=1e-4) and abs(seen[k, 2, 0]) < 1e-5
     policy.keep(np.array([True, False, True]))
     policy.act([envs[0], envs[2]], obs[[0, 2]])
     assert policy.inner.commands[-1][:, 0] == pytest.approx([0.65, 0.0], abs=1e-5)
+    # ramped in: nothing before start_s, then a growing share of the same correction
+    ramp = dataclasses.replace(now, start_s=0.4, ramp_s=0.4)
+    seen = standing([(0.5, 0.0, 0.0)], ramp)[3][:, 0, 0]
+    assert seen[:20] == pytest.approx(0.5, abs=1e-6)
+    share = (np.arange(60) * dt - 0.4).clip(0, 0.4) / 0.4
+    assert seen == pytest.approx(0.5 + share * np.minimum(0.3 * 0.5 * (np.arange(60) + 1) * dt, 0.15), abs=1e-5)
+    # the envelope: at 0.8 m/s the forward correction stops at 0.85; a 0.4 rad/s turn at speed gets no more yaw
+    seen = standing([(0.8, 0.0, 0.0), (0.5, 0.0, 0.4)], now, turn=-0.05)[3][-1]
+    assert seen[0, 0] == pytest.approx(0.85, abs=1e-5)
+    assert seen[1, 2] == pytest.approx(0.4, abs=1e-5) and seen[1, 0] > 0.6
     with pytest.raises(ConfigError, match="CommandFeedback.gain_xy"):
         CommandFeedback(gain_xy=-1.0)

@@ -19,8 +19,11 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
     kit = load_checkpoint(results["train"]["checkpoint"])[2]
     assert kit["train_config"]["action_input_noise"] == 0.3 and len(kit["data"]) == 1
     assert results["evaluate_student"]["episodes"] == results["evaluate_teacher"]["episodes"] > 0
+    # the same student inside the command-feedback loop, on the same commands, labelled as such
+    fb = results["evaluate_student_feedback"]
+    assert fb["episodes"] == results["evaluate_student"]["episodes"] and fb["command_feedback"]["gain_yaw"] > 0
     md = (tmp_path / "run" / "results.md").read_text()
-    assert "teacher tracking error" in md
+    assert "teacher tracking error" in md and "with command feedback" in md
     for sc in reproduce.SCENARIOS:  # every scenario's cells, teacher beside student
         assert f"| {sc} | " in md, sc
         assert [c["cell"] for c in results[f"scenario_{sc}_teacher"]["cells"]] == [
