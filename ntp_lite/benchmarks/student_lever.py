@@ -17,7 +17,9 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
   whose shadow teacher is the data's teacher;
 * ``eval_episodes``: protocol episodes (default 245), seed 0, the same paired commands as
   ``python -m ntp_lite evaluate --policy teacher``;
-* ``feedback``: ``CommandFeedback`` overrides (``{}`` for its defaults): the student is evaluated inside the command
+* ``feedback``: ``CommandFeedback`` overrides (``{}`` for its defaults; ``envelope`` as ``CommandRange`` overrides,
+  e.g. ``{"start_s": 0, "ramp_s": 0, "envelope": {"lo": [-9, -9, -9], "hi": [9, 9, 9], "yaw_limit_fast": 9}}`` for
+  a loop closed from the first tick with no envelope): the student is evaluated inside the command
   feedback loop (``ntp_lite.evaluate.FeedbackPolicy``, departs from the paper); the training is the same as without.
 
 Data and checkpoints are cached under ``--out`` (a rerun resumes; the data is shared by every row with the same data
@@ -43,7 +45,7 @@ from ntp_lite.dagger import DaggerConfig
 from ntp_lite.dagger import run as dagger_run
 from ntp_lite.dataset import open_dataset
 from ntp_lite.evaluate import CommandFeedback, EvalConfig, StudentFactory, evaluate
-from ntp_lite.rollouts import RolloutConfig, rollout
+from ntp_lite.rollouts import CommandRange, RolloutConfig, rollout
 from ntp_lite.train import TrainConfig, train
 
 
@@ -75,7 +77,13 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     else:
         tr = train(tcfg, [open_dataset(out / "data")], out / f"train-{run_id}", progress=False)
     ecfg = dataclasses.replace(EvalConfig.default(), episodes=spec.get("eval_episodes", 245))
-    feedback = CommandFeedback(**spec["feedback"]) if "feedback" in spec else None
+    feedback = None
+    if "feedback" in spec:  # its envelope, if given, as CommandRange overrides
+        fb = dict(spec["feedback"])
+        if "envelope" in fb:
+            fb["envelope"] = CommandRange(**{k: tuple(v) if isinstance(v, list) else v
+                                             for k, v in fb["envelope"].items()})
+        feedback = CommandFeedback(**fb)
     if feedback is not None:
         run_id += f"-feedback-{config_hash(feedback)}"
     res = evaluate(StudentFactory(tr.checkpoint, feedback=feedback), ecfg, seed=0, jobs=jobs)
