@@ -140,8 +140,8 @@ class CommandFeedback(Validated):
     heading error, against x*(t), ψ*(t) integrated from the start pose over the env's filtered command (x* advances
     along ψ*). The correction is ramped in from ``start_s`` over ``ramp_s`` (a start from rest is where students
     fall, and the first second's lag is the stand-still before the first step), and it never takes the command out
-    of ``envelope``, the command range of the teacher data the student learnt from (on an axis already outside it
-    the correction is zero). Why: a student sees no base velocity and no position (its observation is
+    of ``envelope``, the command range of the teacher data the student learnt from (on an axis already outside it,
+    only a correction back toward it passes). Why: a student sees no base velocity and no position (its observation is
     proprioception), and each set of weights walks with a velocity bias of its own that nothing in its window
     corrects; the teacher corrects the same error with its velocity integrator and its heading target ψ*. The loop
     uses the simulator's base pose, as the teacher does (on a robot: its state estimator's). The gains and limits
