@@ -56,3 +56,15 @@ def test_shipped_lever_rows_carry_their_command_commit_and_machine():
         if "falls" in r:
             assert 0 <= r["falls"] <= r["episodes"] and r["tracking_error_mean"] > 0
     reliability_table([r for r in rows if "falls" in r], 0.263)  # every row renders
+
+
+def test_feedback_of_reads_the_loop_and_its_envelope_from_a_spec():
+    from ntp_lite.benchmarks.student_lever import feedback_of
+    from ntp_lite.evaluate import CommandFeedback
+
+    assert feedback_of({"episodes": 600}) is None
+    assert feedback_of({"feedback": {}}) == CommandFeedback()
+    v1 = feedback_of({"feedback": {"start_s": 0, "ramp_s": 0,
+                                   "envelope": {"lo": [-9, -9, -9], "hi": [9, 9, 9], "yaw_limit_fast": 9}}})
+    assert (v1.start_s, v1.ramp_s, v1.envelope.lo, v1.envelope.yaw_limit_fast) == (0, 0, (-9, -9, -9), 9)
+    assert v1.envelope.std == CommandFeedback().envelope.std  # the fields not given keep their defaults

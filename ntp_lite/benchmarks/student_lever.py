@@ -77,13 +77,7 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     else:
         tr = train(tcfg, [open_dataset(out / "data")], out / f"train-{run_id}", progress=False)
     ecfg = dataclasses.replace(EvalConfig.default(), episodes=spec.get("eval_episodes", 245))
-    feedback = None
-    if "feedback" in spec:  # its envelope, if given, as CommandRange overrides
-        fb = dict(spec["feedback"])
-        if "envelope" in fb:
-            fb["envelope"] = CommandRange(**{k: tuple(v) if isinstance(v, list) else v
-                                             for k, v in fb["envelope"].items()})
-        feedback = CommandFeedback(**fb)
+    feedback = feedback_of(spec)
     if feedback is not None:
         run_id += f"-feedback-{config_hash(feedback)}"
     res = evaluate(StudentFactory(tr.checkpoint, feedback=feedback), ecfg, seed=0, jobs=jobs)
@@ -99,6 +93,17 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
             "wall_s": round(time.perf_counter() - t0, 1)}
     atomic_write_text(out / f"row-{run_id}.json", json.dumps(row, default=str) + "\n")
     return row
+
+
+def feedback_of(spec: dict) -> CommandFeedback | None:
+    """The row's command-feedback loop: ``spec["feedback"]`` as ``CommandFeedback`` overrides (its ``envelope`` as
+    ``CommandRange`` overrides), or None without the key."""
+    if "feedback" not in spec:
+        return None
+    fb = dict(spec["feedback"])
+    if "envelope" in fb:
+        fb["envelope"] = CommandRange(**{k: tuple(v) if isinstance(v, list) else v for k, v in fb["envelope"].items()})
+    return CommandFeedback(**fb)
 
 
 def lever_of(spec: dict) -> tuple[str, int, int]:
