@@ -55,7 +55,7 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     cfg = dataclasses.replace(
         base, teacher=dataclasses.replace(base.teacher, **spec.get("teacher", {})),
         episodes=spec.get("episodes", base.episodes),
-        commands=dataclasses.replace(base.commands, **{k: tuple(v) for k, v in spec.get("commands", {}).items()}),
+        commands=command_range(spec.get("commands", {}), base.commands),
         action_noise_levels=tuple(spec.get("noise", base.action_noise_levels)),
         warmup_levels=tuple(spec.get("warmups", base.warmup_levels)),
         push_probability=spec.get("pushes", base.push_probability),
@@ -102,8 +102,15 @@ def feedback_of(spec: dict) -> CommandFeedback | None:
         return None
     fb = dict(spec["feedback"])
     if "envelope" in fb:
-        fb["envelope"] = CommandRange(**{k: tuple(v) if isinstance(v, list) else v for k, v in fb["envelope"].items()})
+        fb["envelope"] = command_range(fb["envelope"])
     return CommandFeedback(**fb)
+
+
+def command_range(overrides: dict, base: CommandRange | None = None) -> CommandRange:
+    """``base`` (default: ``CommandRange()``) with a spec's JSON overrides; JSON lists become the tuples its
+    per-axis fields hold, scalars (``yaw_limit_fast``, ``fast_speed``) stay scalars."""
+    return dataclasses.replace(base or CommandRange(),
+                               **{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
 
 
 def lever_of(spec: dict) -> tuple[str, int, int]:
