@@ -122,6 +122,7 @@ def write_report(out: Path, results: dict, preset: str) -> dict:
                 if k.startswith("evaluate_") and v.get("errors")}
     if protocol:
         figures.append(_plot_tracking(protocol, fig_dir / "tracking_error.png"))
+        figures.append(_plot_tracking_by_yaw(protocol, fig_dir / "tracking_by_yaw.png"))
     figures = [str(f) for f in figures if f is not None]
     lines += ["", *(f"![{Path(f).stem}]({Path(f).relative_to(out)})" for f in figures)]
     md = atomic_write_text(out / "results.md", "\n".join(lines) + "\n")
@@ -180,6 +181,38 @@ def _plot_tracking(files: dict[str, Path], path: Path):
         ax.hist(d["errors"], bins=20, alpha=0.6, label=f"{name} (falls {int(d['fell'].sum())})")
     ax.set(xlabel="tracking error [m]", ylabel="episodes")
     ax.legend(fontsize=7)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _plot_tracking_by_yaw(files: dict[str, Path], path: Path, bins: int = 8):
+    """Mean tracking error (± its standard error) by commanded yaw rate, one line per policy: the paper's view of
+    how tracking varies across turning commands. Protocol episodes are binned on equal-width yaw-rate bins over the
+    commands' range; a fallen episode counts with its error, as in the protocol's mean; empty bins are left out."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    data = {name: np.load(f) for name, f in sorted(files.items(), key=lambda kv: kv[0] != "teacher")}
+    yaw = np.concatenate([d["commands"][:, 2] for d in data.values()])
+    edges = np.linspace(yaw.min(), yaw.max() + 1e-9, bins + 1)
+    centres = (edges[:-1] + edges[1:]) / 2
+    fig, ax = plt.subplots(figsize=(7.2, 3.6))
+    for name, d in data.items():
+        idx = np.digitize(d["commands"][:, 2], edges) - 1
+        err = d["errors"]
+        stats = [(c, err[idx == i].mean(), err[idx == i].std() / np.sqrt((idx == i).sum()))
+                 for i, c in enumerate(centres) if (idx == i).any()]
+        c, m, se = (np.array(v) for v in zip(*stats, strict=True))
+        ax.errorbar(c, m, yerr=se, marker="o", capsize=3,
+                    label=f"{name}: {err.mean():.3f} m, falls {int(d['fell'].sum())} / {len(err)}")
+    ax.set(xlabel="commanded yaw rate [rad/s]", ylabel="tracking error [m]", ylim=(0, None))
+    ax.legend(fontsize=8)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

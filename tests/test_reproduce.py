@@ -29,7 +29,8 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
         assert [c["cell"] for c in results[f"scenario_{sc}_teacher"]["cells"]] == [
             c["cell"] for c in results[f"scenario_{sc}_student"]["cells"]]
     figures = sorted(Path(f).name for f in report["figures"])
-    assert figures == ["tracking_error.png", "training.png"]  # the training curves and the protocol histogram
+    # the training curves, the protocol histogram and the protocol by commanded yaw rate
+    assert figures == ["tracking_by_yaw.png", "tracking_error.png", "training.png"]
     assert all(Path(f).is_file() and Path(f).stat().st_size > 1000 for f in report["figures"])
     for f in figures:  # the report shows each
         assert f"figures/{f}" in md, f
