@@ -151,6 +151,10 @@ class CommandFeedback(Validated):
     gain_yaw: float = param(2.0, ge=0, unit="1/s")  # yaw rate [rad/s per rad]
     limit_xy: float = param(0.15, ge=0, unit="m/s")  # the largest correction of vx and of vy
     limit_yaw: float = param(0.25, ge=0, unit="rad/s")  # the largest correction of the yaw rate
+    # steering toward the path (the Stanley rule of path following): the heading error the yaw loop corrects gains
+    # atan(k · e_lateral / (|v_x| + 0.1 m/s)), so a sideways drift that no sideways command undoes is turned into
+    # (steady state: a lateral error of drift / k); 0 = off
+    lateral_steer: float = param(0.0, ge=0, unit="1/s")
     start_s: float = param(1.0, ge=0, unit="s")  # no correction before this time into the episode
     ramp_s: float = param(2.0, ge=0, unit="s")  # then the correction's share grows linearly to 1 over this time
     envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed
@@ -181,9 +185,11 @@ class FeedbackPolicy:
         self.psi_ref += dt * cmd[:, 2]
         d = self.x_ref - xy
         c, s = np.cos(psi), np.sin(psi)
-        err = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1],
-                        np.angle(np.exp(1j * (self.psi_ref - psi)))], axis=1)
         f = self.config
+        lateral = -s * d[:, 0] + c * d[:, 1]
+        steer = np.arctan(f.lateral_steer * lateral / (np.abs(cmd[:, 0]) + 0.1))
+        err = np.stack([c * d[:, 0] + s * d[:, 1], lateral, np.angle(np.exp(1j * (self.psi_ref - psi))) + steer],
+                       axis=1)
         share = np.clip((self.ticks * dt - f.start_s) / f.ramp_s, 0, 1) if f.ramp_s > 0 else \
             (self.ticks * dt >= f.start_s).astype(float)
         self.ticks += 1

@@ -287,8 +287,9 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
         def keep(self, mask):
             pass
 
-    def standing(commands, feedback, turn=0.0):
-        """The command each env's policy saw at every tick while the robots stand (the envs are never stepped)."""
+    def standing(commands, feedback, turn=0.0, shift=0.0):
+        """The command each env's policy saw at every tick while the robots stand (the envs are never stepped); the
+        last one stands turned by ``turn`` and moved ``shift`` to its left of where its path starts."""
         envs = [DigitEnv(EnvConfig.default()) for _ in commands]
         obs = np.stack([e.reset(options={"command": c, "command_settled": True})[0] for e, c in zip(envs, commands,
                                                                                                    strict=True)])
@@ -297,6 +298,7 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
         q = envs[-1].data.qpos  # the last env stands turned by ``turn`` against its heading target
         yaw = float(yaw_of(q[3:7])) + turn
         q[3:7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        q[0:2] += shift * np.array([-np.sin(yaw), np.cos(yaw)])
         for _ in range(60):
             policy.act(envs, obs)
         return policy, envs, obs, np.array(policy.inner.commands)  # (ticks, envs, 3)
@@ -323,5 +325,11 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
     seen = standing([(0.8, 0.0, 0.0), (0.5, 0.0, 0.4)], now, turn=-0.05)[3][-1]
     assert seen[0, 0] == pytest.approx(0.85, abs=1e-5)
     assert seen[1, 2] == pytest.approx(0.4, abs=1e-5) and seen[1, 0] > 0.6
+    # steering toward the path: a robot 5 cm left of its straight path turns right by gain_yaw · atan(k e / (v + 0.1))
+    # (without the rule its yaw rate is left alone); the sideways command corrects the same error as before
+    steer = dataclasses.replace(now, lateral_steer=1.0)
+    for fb, yaw in ((now, 0.0), (steer, -2.0 * np.arctan(0.05 / 0.6))):
+        seen = standing([(0.5, 0.0, 0.0)], fb, shift=0.05)[3][-1, 0]
+        assert seen[2] == pytest.approx(yaw, abs=1e-4) and seen[1] == pytest.approx(-0.3 * 0.05, abs=1e-4)
     with pytest.raises(ConfigError, match="CommandFeedback.gain_xy"):
         CommandFeedback(gain_xy=-1.0)
