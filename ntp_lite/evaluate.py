@@ -145,7 +145,8 @@ class CommandFeedback(Validated):
     proprioception), and each set of weights walks with a velocity bias of its own that nothing in its window
     corrects; the teacher corrects the same error with its velocity integrator and its heading target ψ*. The loop
     uses the simulator's base pose, as the teacher does (on a robot: its state estimator's). The gains and limits
-    were chosen on 10 protocol-like episodes of the shipped weights (research log, "Command feedback")."""
+    were chosen on 10 protocol-like episodes of the shipped weights, ``lateral_steer`` from the drift it must undo
+    (research log, "Command feedback" and "Steering toward the path")."""
 
     gain_xy: float = param(0.3, ge=0, unit="1/s")  # forward and sideways [m/s per m]
     gain_yaw: float = param(2.0, ge=0, unit="1/s")  # yaw rate [rad/s per rad]
@@ -153,8 +154,9 @@ class CommandFeedback(Validated):
     limit_yaw: float = param(0.25, ge=0, unit="rad/s")  # the largest correction of the yaw rate
     # steering toward the path (the Stanley rule of path following): the heading error the yaw loop corrects gains
     # atan(k · e_lateral / (|v_x| + 0.1 m/s)), so a sideways drift that no sideways command undoes is turned into
-    # (steady state: a lateral error of drift / k); 0 = off
-    lateral_steer: float = param(0.0, ge=0, unit="1/s")
+    # (steady state: a lateral error of drift / k, 0.1 m for the largest drift measured, 0.1 m/s, at k = 1; chosen
+    # so, not tuned); 0 = off
+    lateral_steer: float = param(1.0, ge=0, unit="1/s")
     start_s: float = param(1.0, ge=0, unit="s")  # no correction before this time into the episode
     ramp_s: float = param(2.0, ge=0, unit="s")  # then the correction's share grows linearly to 1 over this time
     envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed
