@@ -43,12 +43,11 @@ demo: $(STAMP)
 media: $(STAMP)
 	$(PY) -m ntp_lite demo --video notebooks/media/walk.gif
 
-## every notebook executed and rendered to HTML with its outputs under runs/book/ (BOOK_TINY=0: default preset)
+## every notebook executed and rendered to HTML with its outputs under runs/book/ (BOOK_TINY=0: default preset);
+## the math is MathML, so the pages read offline
 BOOK_TINY ?= 1
 book: $(STAMP)
-	mkdir -p runs/book
-	NTP_LITE_TINY=$(BOOK_TINY) $(PY) -m jupyter nbconvert --to html --execute --ExecutePreprocessor.timeout=3600 \
-		--output-dir runs/book notebooks/0*.ipynb
+	NTP_LITE_TINY=$(BOOK_TINY) $(PY) -m ntp_lite.book --out runs/book notebooks/0*.ipynb
 
 clean:
 	rm -rf runs .pytest_cache
