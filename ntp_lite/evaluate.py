@@ -157,6 +157,9 @@ class CommandFeedback(Validated):
     # (steady state: a lateral error of drift / k, 0.1 m for the largest drift measured, 0.1 m/s, at k = 1; chosen
     # so, not tuned); 0 = off
     lateral_steer: float = param(1.0, ge=0, unit="1/s")
+    # the commanded yaw rate the student sees grows linearly from 0 over this time from the start (the heading it
+    # lags is then the loop's to catch up); 0 = off
+    turn_in_s: float = param(0.0, ge=0, unit="s")
     start_s: float = param(1.0, ge=0, unit="s")  # no correction before this time into the episode
     ramp_s: float = param(2.0, ge=0, unit="s")  # then the correction's share grows linearly to 1 over this time
     envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed
@@ -198,6 +201,8 @@ class FeedbackPolicy:
         corr = share[:, None] * np.clip(self._gain * err, -self._limit, self._limit)
         obs = np.array(obs, np.float32, copy=True)
         seen = obs[:, OBS_FIELDS["command"]].astype(float)
+        if f.turn_in_s > 0:
+            seen[:, 2] *= np.clip((self.ticks - 1) * dt / f.turn_in_s, 0, 1)
         lo, hi = np.tile(f.envelope.lo, (len(envs), 1)), np.tile(f.envelope.hi, (len(envs), 1))
         fast = np.abs(seen[:, 0] + corr[:, 0]) > f.envelope.fast_speed  # the yaw cap at speed
         lo[fast, 2] = np.maximum(lo[fast, 2], -f.envelope.yaw_limit_fast)
