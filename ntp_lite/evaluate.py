@@ -145,8 +145,9 @@ class CommandFeedback(Validated):
     proprioception), and each set of weights walks with a velocity bias of its own that nothing in its window
     corrects; the teacher corrects the same error with its velocity integrator and its heading target ψ*. The loop
     uses the simulator's base pose, as the teacher does (on a robot: its state estimator's). The gains and limits
-    were chosen on 10 protocol-like episodes of the shipped weights, ``lateral_steer`` from the drift it must undo
-    (research log, "Command feedback" and "Steering toward the path")."""
+    were chosen on 10 protocol-like episodes of the shipped weights, ``lateral_steer`` from the drift it must undo,
+    ``turn_in_s`` as the shorter of the two turn-ins measured (research log, "Command feedback", "Steering toward
+    the path" and "Turning in")."""
 
     gain_xy: float = param(0.3, ge=0, unit="1/s")  # forward and sideways [m/s per m]
     gain_yaw: float = param(2.0, ge=0, unit="1/s")  # yaw rate [rad/s per rad]
@@ -158,8 +159,9 @@ class CommandFeedback(Validated):
     # so, not tuned); 0 = off
     lateral_steer: float = param(1.0, ge=0, unit="1/s")
     # the commanded yaw rate the student sees grows linearly from 0 over this time from the start (the heading it
-    # lags is then the loop's to catch up); 0 = off
-    turn_in_s: float = param(0.0, ge=0, unit="s")
+    # lags is then the loop's to catch up): the students' falls are fast turning starts, where the teacher's data is
+    # thinnest; 0 = off
+    turn_in_s: float = param(1.0, ge=0, unit="s")
     start_s: float = param(1.0, ge=0, unit="s")  # no correction before this time into the episode
     ramp_s: float = param(2.0, ge=0, unit="s")  # then the correction's share grows linearly to 1 over this time
     envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed

@@ -304,8 +304,8 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
         return policy, envs, obs, np.array(policy.inner.commands)  # (ticks, envs, 3)
 
     dt = EnvConfig.default().control_dt
-    now = CommandFeedback(gain_xy=0.3, gain_yaw=2.0, limit_xy=0.15, limit_yaw=0.25, lateral_steer=0.0, start_s=0.0,
-                          ramp_s=0.0)
+    now = CommandFeedback(gain_xy=0.3, gain_yaw=2.0, limit_xy=0.15, limit_yaw=0.25, lateral_steer=0.0, turn_in_s=0.0,
+                          start_s=0.0, ramp_s=0.0)
     policy, envs, obs, seen = standing([(0.5, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)], now, turn=0.05)
     for k in range(60):
         lag = 0.5 * (k + 1) * dt  # env 0's path error [m], straight ahead
