@@ -155,8 +155,7 @@ class CommandFeedback(Validated):
     limit_yaw: float = param(0.25, ge=0, unit="rad/s")  # the largest correction of the yaw rate
     # steering toward the path (the Stanley rule of path following): the heading error the yaw loop corrects gains
     # atan(k · e_lateral / (|v_x| + 0.1 m/s)), so a sideways drift that no sideways command undoes is turned into
-    # (steady state: a lateral error of drift / k, 0.1 m for the largest drift measured, 0.1 m/s, at k = 1; chosen
-    # so, not tuned); 0 = off
+    # (steady state: a lateral error of drift / k); 0 = off
     lateral_steer: float = param(1.0, ge=0, unit="1/s")
     # the commanded yaw rate the student sees grows linearly from 0 over this time from the start (the heading it
     # lags is then the loop's to catch up): the students' falls are fast turning starts, where the teacher's data is
