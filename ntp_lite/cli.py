@@ -22,7 +22,8 @@ STAGES: dict[str, tuple[str, str]] = {
     "robot": ("ntp_lite.robot", "build the Digit-like MJCF and print its key numbers"),
     "rollout": ("ntp_lite.rollouts", "roll out the teacher or the model-based variant into a dataset"),
     "retarget": ("ntp_lite.retarget", "retarget human motion to the robot into an obs-only dataset"),
-    "train": ("ntp_lite.train", "train the causal transformer by masked next-token prediction"),
+    # ``train`` may run DAgger rounds, so its command line lives in ``dagger``, which builds on ``ntp_lite.train``
+    "train": ("ntp_lite.dagger", "train the causal transformer by masked next-token prediction"),
     "select": ("ntp_lite.selection", "choose among a run's kept checkpoints by closed-loop validation"),
     "evaluate": ("ntp_lite.evaluate", "closed-loop tracking-error evaluation of a policy"),
     "study": ("ntp_lite.studies", "the paper's studies (ablations, scaling, action-free data, seeds, correlation)"),

@@ -1,7 +1,9 @@
 """DAgger (Ross et al. 2011): the student drives, the teacher labels the states it visits. Opt-in, not the paper.
 
 The paper trains on offline data only; this module departs from it and is reached only through
-``python -m ntp_lite train --dagger-rounds N`` (or :func:`run`). Round 0 is the ordinary training run. Each later
+``python -m ntp_lite train --dagger-rounds N`` (or :func:`run`). It also holds the ``train`` stage's command line
+(:func:`add_cli_arguments`, :func:`run_cli`), because that command may run DAgger: this module builds on
+``ntp_lite.train``, which knows nothing of DAgger. Round 0 is the ordinary training run. Each later
 round rolls the latest student out on the teacher's command distribution with a shadow teacher beside it: the
 student's targets drive the servos, the teacher's targets for the same states (its gait clock and integrators
 following the student's motion) are recorded as the actions. The new episodes join the data, and the student is
@@ -19,11 +21,13 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ntp_lite.config import ConfigError, Presets, config_hash, param, to_dict
+from ntp_lite.config import ConfigError, Presets, config_hash, for_preset, param, stage_dir, to_dict
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
-from ntp_lite.train import TrainConfig, TrainResult, train
+from ntp_lite.train import TrainConfig, TrainResult, config_from_args, data_id, open_data, train
+from ntp_lite.train import add_cli_arguments as add_training_arguments
+from ntp_lite.train import run as run_training
 
 
 def _student_rollouts() -> RolloutConfig:
@@ -107,3 +111,40 @@ def run(cfg: TrainConfig, datasets, workdir: str | Path, dcfg: DaggerConfig | No
                      "student_fall_rate": g.fall_rate, "student_falls": g.falls, "episodes": g.attempted,
                      "frames_added": int(collected.num_frames)})
     return result, rows
+
+
+def run_stage(cfg: TrainConfig, dcfg: DaggerConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, data,
+              progress: bool | None = None) -> dict:
+    """The ``train`` stage with DAgger rounds: :func:`run` under ``out/train/dagger-<hash>``, the student rollouts
+    on ``jobs`` processes. Returns the CLI's metrics (the last round's training metrics and one row per round)."""
+    cfg = cfg.replace(seed=seed)
+    datasets = open_data(data)
+    workdir = stage_dir(out, "train", "dagger", cfg, dcfg, data_id(datasets), seed)
+    r, rounds = run(cfg, datasets, workdir, dcfg, seed=seed, jobs=jobs, progress=progress)
+    return {**r.to_dict(), "dagger_rounds": rounds}
+
+
+# --- the ``train`` stage's command line ---------------------------------------------------------------------
+def add_cli_arguments(parser) -> None:
+    add_training_arguments(parser)
+    parser.add_argument("--dagger-rounds", type=int, default=0, metavar="N",
+                        help="departs from the paper: N rounds of student rollouts relabelled by the teacher, each "
+                             "followed by retraining on the aggregate (ntp_lite.dagger); 0 = off")
+    parser.add_argument("--dagger-episodes", type=int, default=None, metavar="M",
+                        help="student episodes per DAgger round (default: 200; tiny preset 2)")
+    parser.add_argument("--jobs", type=int, default=1, help="parallel processes for DAgger's student rollouts")
+
+
+def run_cli(args) -> dict:
+    cfg = config_from_args(args)
+    if not args.dagger_rounds:
+        return run_training(cfg, args.out, seed=args.seed, data=args.data, resume=args.resume,
+                            stop_after=args.stop_after)
+    if args.dagger_rounds < 0:
+        raise ConfigError(f"--dagger-rounds: {args.dagger_rounds!r}; expected an int >= 0")
+    if args.resume or args.stop_after is not None:
+        raise ConfigError("--dagger-rounds: resumes by itself (rerun the same command); drop --resume/--stop-after")
+    dcfg = for_preset(DaggerConfig, args.preset)
+    dcfg = dataclasses.replace(dcfg, rounds=args.dagger_rounds,
+                               episodes=args.dagger_episodes if args.dagger_episodes is not None else dcfg.episodes)
+    return run_stage(cfg, dcfg, args.out, seed=args.seed, jobs=args.jobs, data=args.data)

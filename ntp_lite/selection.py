@@ -83,7 +83,7 @@ def select(checkpoints, cfg: SelectConfig | None = None, out: str | Path = "runs
     return the chosen one with every candidate's numbers."""
     from ntp_lite.checkpoint import load_checkpoint
 
-    evaluate = importlib.import_module("ntp_lite.evaluate")  # the module (the package exports its function)
+    evaluate = importlib.import_module("ntp_lite.evaluate")  # looked up at call time: tests stand in for its run
 
     cfg = cfg or SelectConfig.default()
     vcfg, vseed = cfg.validation(), VALIDATION_SEED + seed

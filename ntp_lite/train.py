@@ -175,7 +175,8 @@ def stage_at(cfg: TrainConfig, step: int) -> str:
 
 
 # --- data -----------------------------------------------------------------------------------------------------
-def _open(datasets) -> list:
+def open_data(datasets) -> list:
+    """Dataset folders or opened datasets (one or a sequence) -> opened :class:`TrajectoryDataset` list."""
     from ntp_lite.dataset import TrajectoryDataset, open_dataset
 
     if isinstance(datasets, (str, Path, TrajectoryDataset)):
@@ -233,7 +234,7 @@ def data_summary(datasets) -> list[dict]:
     return out
 
 
-def _data_id(datasets) -> list:
+def data_id(datasets) -> list:
     """What identifies the training data in a run's hash: each dataset's generating config hash, a hash of its
     statistics (a content fingerprint) and its size — never its folder, so the same data copied or regenerated
     elsewhere gives the same run hash and the same run folder name."""
@@ -347,10 +348,10 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     the finished run of this exact config and data is reused. ``progress``: tqdm bar (None: only on a terminal).
     """
     workdir = Path(workdir)
-    datasets = _open(datasets)
+    datasets = open_data(datasets)
     mcfg = cfg.model
     _check_dims(datasets, mcfg)
-    run_hash = config_hash(cfg, _data_id(datasets))
+    run_hash = config_hash(cfg, data_id(datasets))
     metrics_path = workdir / "metrics.json"
     if not resume and stop_after is None and metrics_path.is_file():
         done = json.loads(metrics_path.read_text())
@@ -548,7 +549,7 @@ def check_data_fits(checkpoint: str | Path, datasets) -> None:
     """Raise :class:`TrainError` if ``datasets`` do not have the checkpoint's observation/action sizes."""
     model, _ = load_model(checkpoint)
     try:
-        _check_dims(_open(datasets), model.cfg)
+        _check_dims(open_data(datasets), model.cfg)
     except TrainError as e:
         raise TrainError(f"{e} (checkpoint {checkpoint})") from None
 
@@ -576,12 +577,6 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--keep-checkpoints", type=int, default=None, metavar="N",
                         help="also keep the weights of the last N checkpoints (every ckpt_interval steps) for "
                              "`ntp_lite select` (closed-loop checkpoint selection)")
-    parser.add_argument("--dagger-rounds", type=int, default=0, metavar="N",
-                        help="departs from the paper: N rounds of student rollouts relabelled by the teacher, each "
-                             "followed by retraining on the aggregate (ntp_lite.dagger); 0 = off")
-    parser.add_argument("--dagger-episodes", type=int, default=None, metavar="M",
-                        help="student episodes per DAgger round (default: 200; tiny preset 2)")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel processes for DAgger's student rollouts")
 
 
 def config_from_args(args) -> TrainConfig:
@@ -608,39 +603,16 @@ def config_from_args(args) -> TrainConfig:
     return cfg.replace(model=mcfg, seed=args.seed, **changes)
 
 
-def run(cfg: TrainConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, data, dagger=None, resume: bool = False,
+def run(cfg: TrainConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, data, resume: bool = False,
         stop_after: int | None = None, progress: bool | None = None) -> dict:
     """The ``train`` stage: :func:`train` on ``data`` (dataset folders or opened datasets) with ``seed`` as the
-    training seed, under ``out/train/train-<hash of cfg, data>``. ``dagger`` (a ``DaggerConfig``, opt-in, departs
-    from the paper) runs :func:`ntp_lite.dagger.run` instead, under ``out/train/dagger-<hash>``, its student
-    rollouts on ``jobs`` processes. Returns the CLI's metrics."""
+    training seed, under ``out/train/train-<hash of cfg, data>``. Returns the CLI's metrics. ``jobs`` is every
+    stage's signature; one training is one process (its threads are torch's, ``torchrun`` runs several). (The CLI's
+    ``--dagger-rounds`` is :func:`ntp_lite.dagger.run_stage`: DAgger builds on this module, not the reverse.)"""
     cfg = cfg.replace(seed=seed)
-    datasets = _open(data)
-    if dagger is not None and dagger.rounds > 0:
-        from ntp_lite import dagger as dagger_mod
-
-        if resume or stop_after is not None:
-            raise ConfigError("--dagger-rounds: resumes by itself (rerun the same command); drop --resume/--stop-after")
-        workdir = stage_dir(out, "train", "dagger", cfg, dagger, _data_id(datasets), seed)
-        r, rounds = dagger_mod.run(cfg, datasets, workdir, dagger, seed=seed, jobs=jobs, progress=progress)
-        return {**r.to_dict(), "dagger_rounds": rounds}
-    workdir = stage_dir(out, "train", "train", cfg, _data_id(datasets))
+    datasets = open_data(data)
+    workdir = stage_dir(out, "train", "train", cfg, data_id(datasets))
     return train(cfg, datasets, workdir, resume=resume, stop_after=stop_after, progress=progress).to_dict()
-
-
-def run_cli(args) -> dict:
-    dcfg = None
-    if args.dagger_rounds:
-        from ntp_lite import dagger
-
-        if args.dagger_rounds < 0:
-            raise ConfigError(f"--dagger-rounds: {args.dagger_rounds!r}; expected an int >= 0")
-        dcfg = for_preset(dagger.DaggerConfig, args.preset)
-        dcfg = dataclasses.replace(dcfg, rounds=args.dagger_rounds,
-                                   episodes=args.dagger_episodes if args.dagger_episodes is not None
-                                   else dcfg.episodes)
-    return run(config_from_args(args), args.out, seed=args.seed, jobs=args.jobs, data=args.data, dagger=dcfg,
-               resume=args.resume, stop_after=args.stop_after)
 
 
 __all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "run", "train", "train_step", "make_optimizer",

@@ -1,0 +1,87 @@
+"""The package's import graph has no cycle, counting imports inside functions (lazy ones) too."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parents[1] / "ntp_lite"
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PKG.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _resolve(name: str, modules: set[str]) -> str | None:
+    while name and name not in modules:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the package modules it imports anywhere in its body (``from a import b`` counts ``a.b`` when
+    ``b`` is a module). The root ``ntp_lite/__init__.py`` is left out: it only re-exports, lazily by name."""
+    files = {_module_name(p): p for p in PKG.rglob("*.py")}
+    modules = set(files)
+    graph: dict[str, set[str]] = {}
+    for mod, path in files.items():
+        if mod == "ntp_lite":
+            continue
+        deps = set()
+        base = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                root = node.module or ""
+                if node.level:
+                    up = base.split(".")[: len(base.split(".")) - (node.level - 1)]
+                    root = ".".join(up + ([root] if root else []))
+                names = [f"{root}.{a.name}" if f"{root}.{a.name}" in modules else root for a in node.names]
+            else:
+                continue
+            for n in names:
+                target = _resolve(n, modules) if n.startswith("ntp_lite") else None
+                if target and target not in (mod, "ntp_lite"):
+                    deps.add(target)
+        graph[mod] = deps
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m: str) -> list[str] | None:
+        state[m] = 1
+        stack.append(m)
+        for d in sorted(graph.get(m, ())):
+            if state.get(d) == 1:
+                return stack[stack.index(d):] + [d]
+            if d not in state and (c := visit(d)):
+                return c
+        stack.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state and (c := visit(m)):
+            return c
+    return None
+
+
+def test_find_cycle_sees_a_lazy_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_import_graph_reads_function_level_imports():
+    g = import_graph()
+    assert "ntp_lite.train" in g["ntp_lite.dagger"]  # a top-level import
+    assert "ntp_lite.policy" in g["ntp_lite.dagger"]  # imported inside StudentEpisodeMaker.__call__
+
+
+def test_package_has_no_import_cycle():
+    cycle = find_cycle(import_graph())
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
