@@ -166,6 +166,11 @@ class CommandFeedback(Validated):
     envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed
 
 
+def _ramp(t: np.ndarray, start: float, length: float) -> np.ndarray:
+    """0 before ``start``, then rising linearly to 1 over ``length`` seconds (a step at ``start`` if 0)."""
+    return np.clip((t - start) / length, 0, 1) if length > 0 else (t >= start).astype(float)
+
+
 class FeedbackPolicy:
     """A batch policy whose observations' command field :class:`CommandFeedback` corrects before ``inner`` acts."""
 
@@ -196,14 +201,12 @@ class FeedbackPolicy:
         steer = np.arctan(f.lateral_steer * lateral / (np.abs(cmd[:, 0]) + 0.1))
         err = np.stack([c * d[:, 0] + s * d[:, 1], lateral, np.angle(np.exp(1j * (self.psi_ref - psi))) + steer],
                        axis=1)
-        share = np.clip((self.ticks * dt - f.start_s) / f.ramp_s, 0, 1) if f.ramp_s > 0 else \
-            (self.ticks * dt >= f.start_s).astype(float)
+        t = self.ticks * dt  # time of this tick into the episode [s]
         self.ticks += 1
-        corr = share[:, None] * np.clip(self._gain * err, -self._limit, self._limit)
+        corr = _ramp(t, f.start_s, f.ramp_s)[:, None] * np.clip(self._gain * err, -self._limit, self._limit)
         obs = np.array(obs, np.float32, copy=True)
         seen = obs[:, OBS_FIELDS["command"]].astype(float)
-        if f.turn_in_s > 0:
-            seen[:, 2] *= np.clip((self.ticks - 1) * dt / f.turn_in_s, 0, 1)
+        seen[:, 2] *= _ramp(t, 0.0, f.turn_in_s)
         lo, hi = np.tile(f.envelope.lo, (len(envs), 1)), np.tile(f.envelope.hi, (len(envs), 1))
         fast = np.abs(seen[:, 0] + corr[:, 0]) > f.envelope.fast_speed  # the yaw cap at speed
         lo[fast, 2] = np.maximum(lo[fast, 2], -f.envelope.yaw_limit_fast)
