@@ -106,6 +106,56 @@ def filter_alpha(config: EnvConfig) -> float:
     return 1.0 - np.exp(-config.control_dt / config.command_tau) if config.command_tau > 0 else 1.0
 
 
+def check_command(command) -> np.ndarray:
+    """``command`` as a (3,) float array (vx [m/s], vy [m/s], yaw rate [rad/s]); ValueError unless 3 finite numbers."""
+    c = np.asarray(command, float).reshape(-1)
+    if c.shape != (3,) or not np.all(np.isfinite(c)):
+        raise ValueError(f"command: expected 3 finite numbers (vx, vy, yaw_rate), got {command!r}")
+    return c
+
+
+class Drive:
+    """What a control step does before and while the physics runs, shared by both faces (``DigitEnv`` and the
+    dm_control task of ``ntp_lite.suite``) so that they cannot drift apart: the raw command and its first-order
+    low-pass, the joint targets clipped to the joint ranges (a non-finite vector keeps the last targets, and the
+    episode ends as diverged: NaN never reaches the servos), and a pending push counted in physics steps."""
+
+    def __init__(self, config: EnvConfig, low: np.ndarray, high: np.ndarray):
+        self.config, self.low, self.high = config, low, high
+        self.alpha = filter_alpha(config)
+        self.reset((0.0, 0.0, 0.0))
+
+    def reset(self, command, settled: bool = False) -> None:
+        """A new episode: ``command`` raw, the filtered one at zero (or already at ``command`` if ``settled``)."""
+        self.set_command(command)
+        self.command = self.command_raw.copy() if settled else np.zeros(3)
+        self.push_force, self.push_steps = np.zeros(3), 0
+
+    def set_command(self, command) -> None:
+        self.command_raw = check_command(command)
+
+    def push(self, force_xy, duration: float) -> None:
+        """A horizontal force [N] on the torso for ``duration`` seconds from the next control step on."""
+        self.push_force = np.array([force_xy[0], force_xy[1], 0.0])
+        self.push_steps = int(round(duration / self.config.robot.timestep))
+
+    def begin_step(self, data: mujoco.MjData, action) -> tuple[np.ndarray, bool]:
+        """Set ``data.ctrl`` from ``action`` and advance the command filter; returns (applied targets, diverged)."""
+        a = np.clip(np.asarray(action, np.float64).reshape(-1), self.low, self.high)
+        diverged = not np.all(np.isfinite(a))
+        if diverged:
+            a = data.ctrl.copy()
+        data.ctrl[:] = a
+        self.command = self.command + self.alpha * (self.command_raw - self.command)
+        return a, diverged
+
+    def take_push(self, n: int) -> int:
+        """How many of the next ``n`` physics steps the push acts in (and count them off)."""
+        k = min(self.push_steps, n)
+        self.push_steps -= k
+        return k
+
+
 class DigitEnv(gym.Env):
     """Digit-like humanoid on flat ground (see module docstring)."""
 
@@ -123,23 +173,27 @@ class DigitEnv(gym.Env):
                                            dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
         self._renderer = None
-        self._alpha = filter_alpha(self.config)
-        self.command = np.zeros(3)
-        self.command_raw = np.zeros(3)
+        self.drive = Drive(self.config, self.action_low, self.action_high)
         self.steps = 0
+
+    @property
+    def command(self) -> np.ndarray:
+        """The filtered command the observation holds (vx [m/s], vy [m/s], yaw rate [rad/s])."""
+        return self.drive.command
+
+    @property
+    def command_raw(self) -> np.ndarray:
+        """The command as last set, before the low-pass."""
+        return self.drive.command_raw
 
     # -- commands ------------------------------------------------------------------------------------------------
     def set_command(self, command) -> None:
         """Change the raw command (vx [m/s], vy [m/s], yaw rate [rad/s]); the filtered one follows."""
-        c = np.asarray(command, float).reshape(-1)
-        if c.shape != (3,) or not np.all(np.isfinite(c)):
-            raise ValueError(f"command: expected 3 finite numbers (vx, vy, yaw_rate), got {command!r}")
-        self.command_raw = c
+        self.drive.set_command(command)
 
     def push(self, force_xy, duration: float) -> None:
         """Apply a horizontal force [N] to the torso for ``duration`` seconds from now."""
-        self._push_force = np.array([force_xy[0], force_xy[1], 0.0])
-        self._push_steps = int(round(duration / self.config.robot.timestep))
+        self.drive.push(force_xy, duration)
 
     # -- gym API ---------------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -153,30 +207,20 @@ class DigitEnv(gym.Env):
             q = self.data.qpos[self.idx.act_qpos] + off
             self.data.qpos[self.idx.act_qpos] = np.clip(q, self.action_low, self.action_high)
         mujoco.mj_forward(self.model, self.data)
-        self.set_command(options.get("command", (0.0, 0.0, 0.0)))
-        self.command = self.command_raw.copy() if options.get("command_settled", False) else np.zeros(3)
+        self.drive.reset(options.get("command", (0.0, 0.0, 0.0)), options.get("command_settled", False))
         self.steps = 0
-        self._push_force, self._push_steps = np.zeros(3), 0
         return self._obs(), self._info(fell=False, diverged=False)
 
     def step(self, action):
         a = np.asarray(action, np.float64).reshape(-1)
         if a.shape != (ACTION_DIM,):
             raise ValueError(f"action: expected shape ({ACTION_DIM},), got {np.shape(action)}")
-        a = np.clip(a, self.action_low, self.action_high)
-        if not np.all(np.isfinite(a)):
-            a = self.data.ctrl.copy()  # never feed NaN to the servos; the episode ends as diverged below
-            diverged = True
-        else:
-            diverged = False
-        self.data.ctrl[:] = a
-        self.command = self.command + self._alpha * (self.command_raw - self.command)
+        a, diverged = self.drive.begin_step(self.data, a)
         n = self.config.substeps  # physics steps per control step: the push's first, then the rest at once
-        k = min(self._push_steps, n)
+        k = self.drive.take_push(n)
         if k:
-            self.data.xfrc_applied[self.idx.torso, :3] = self._push_force
+            self.data.xfrc_applied[self.idx.torso, :3] = self.drive.push_force
             mujoco.mj_step(self.model, self.data, k)
-            self._push_steps -= k
         if n > k:
             self.data.xfrc_applied[self.idx.torso, :3] = 0.0
             mujoco.mj_step(self.model, self.data, n - k)

@@ -12,8 +12,9 @@ dm_env expects of a truncation. The reward is 0: the kit imitates, it does not l
     ts = env.step(action)               # ts.observation["state"]: (49,) float32
     pixels = env.physics.render(240, 320, camera_id="track")
 
-Pushes: ``env.task.push(force_xy, duration)`` applies a horizontal force on the torso from the next step on, for
-``duration`` rounded to whole control steps (DigitEnv counts physics steps; the two agree for multiples of 20 ms).
+Pushes: ``env.task.push(force_xy, duration)`` applies a horizontal force on the torso from the next step on, in
+every control step that ``duration`` reaches (DigitEnv stops it at the physics step; the two agree for multiples
+of 20 ms).
 """
 
 from __future__ import annotations
@@ -28,36 +29,40 @@ from dm_env import specs
 
 from ntp_lite.layout import ACTION_DIM, OBS_DIM
 from ntp_lite.robot import Indices, build_model
-from ntp_lite.sim import EnvConfig, fallen, filter_alpha, joint_ranges, observe, state_ok
+from ntp_lite.sim import Drive, EnvConfig, fallen, joint_ranges, observe, state_ok
 
 TASKS = ("walk",)
 
 
 class Walk(control.Task):
-    """Follow a (vx [m/s], vy [m/s], yaw rate [rad/s]) command; ``set_command`` changes it mid-episode."""
+    """Follow a (vx [m/s], vy [m/s], yaw rate [rad/s]) command; ``set_command`` changes it mid-episode.
 
-    def __init__(self, config: EnvConfig, command=(0.0, 0.0, 0.0), command_settled: bool = False):
+    The command, its low-pass, the targets' clipping and the push are ``ntp_lite.sim.Drive``'s, as in ``DigitEnv``.
+    """
+
+    def __init__(self, config: EnvConfig, command=(0.0, 0.0, 0.0), command_settled: bool = False,
+                 model: mujoco.MjModel | None = None):
         self.config = config
-        self.command_raw = self._check(command)
         self.command_settled = command_settled
-        self.command = np.zeros(3)
-        self._alpha = filter_alpha(config)
-        self._push, self._push_steps = np.zeros(3), 0
+        model = model if model is not None else build_model(config.robot)
+        self.drive = Drive(config, *joint_ranges(model, Indices.of(model)))
+        self.drive.reset(command, command_settled)
         self.idx: Indices | None = None
 
-    @staticmethod
-    def _check(command) -> np.ndarray:
-        c = np.asarray(command, float).reshape(-1)
-        if c.shape != (3,) or not np.all(np.isfinite(c)):
-            raise ValueError(f"command: expected 3 finite numbers (vx, vy, yaw_rate), got {command!r}")
-        return c
+    @property
+    def command(self) -> np.ndarray:
+        """The filtered command the observation holds."""
+        return self.drive.command
+
+    @property
+    def command_raw(self) -> np.ndarray:
+        return self.drive.command_raw
 
     def set_command(self, command) -> None:
-        self.command_raw = self._check(command)
+        self.drive.set_command(command)
 
     def push(self, force_xy, duration: float) -> None:
-        self._push = np.array([force_xy[0], force_xy[1], 0.0])
-        self._push_steps = int(round(duration / self.config.control_dt))
+        self.drive.push(force_xy, duration)
 
     # --- dm_control.rl.control.Task -----------------------------------------------------------------------------
     def initialize_episode(self, physics: Physics) -> None:
@@ -65,24 +70,19 @@ class Walk(control.Task):
         self.idx = Indices.of(model)
         mujoco.mj_resetDataKeyframe(model, data, self.idx.key_stand)
         mujoco.mj_forward(model, data)
-        self.command = self.command_raw.copy() if self.command_settled else np.zeros(3)
-        self._push, self._push_steps = np.zeros(3), 0
-        self._low, self._high = joint_ranges(model, self.idx)
+        self.drive.reset(self.drive.command_raw, self.command_settled)
 
     def action_spec(self, physics: Physics) -> specs.BoundedArray:
-        lo, hi = joint_ranges(physics.model.ptr, self.idx or Indices.of(physics.model.ptr))
-        return specs.BoundedArray((ACTION_DIM,), np.float64, lo, hi, name="joint_position_targets")
+        return specs.BoundedArray((ACTION_DIM,), np.float64, self.drive.low, self.drive.high,
+                                  name="joint_position_targets")
 
     def before_step(self, action, physics: Physics) -> None:
-        a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), self._low, self._high)
         data = physics.data.ptr
-        data.ctrl[:] = a if np.all(np.isfinite(a)) else data.ctrl
-        self.command = self.command + self._alpha * (self.command_raw - self.command)
-        if self._push_steps > 0:
-            data.xfrc_applied[self.idx.torso, :3] = self._push
-            self._push_steps -= 1
-        else:
-            data.xfrc_applied[self.idx.torso, :3] = 0.0
+        self.drive.begin_step(data, np.asarray(action, np.float64).reshape(ACTION_DIM))
+        # dm_control runs the control step's physics steps after this, under one applied force: a push acts in
+        # every physics step of a control step it reaches (DigitEnv stops it at the physics step)
+        pushing = self.drive.take_push(self.config.substeps) > 0
+        data.xfrc_applied[self.idx.torso, :3] = self.drive.push_force if pushing else 0.0
 
     def get_observation(self, physics: Physics) -> collections.OrderedDict:
         return collections.OrderedDict(state=observe(physics.data.ptr, self.idx, self.command))
@@ -106,8 +106,9 @@ def load(task: str = "walk", *, command=(0.0, 0.0, 0.0), config: EnvConfig | Non
     if task not in TASKS:
         raise ValueError(f"task: unknown task {task!r}; expected one of {TASKS}")
     config = config or EnvConfig.default()
-    physics = Physics.from_model(wrapper.MjModel(build_model(config.robot)))
-    return control.Environment(physics, Walk(config, command, command_settled),
+    model = build_model(config.robot)
+    physics = Physics.from_model(wrapper.MjModel(model))
+    return control.Environment(physics, Walk(config, command, command_settled, model),
                                time_limit=config.episode_seconds - 1e-9, n_sub_steps=config.substeps,
                                legacy_step=False)
 
