@@ -102,7 +102,7 @@ def _tree_bytes(root: Path) -> dict[str, bytes]:
 
 def _expected_meta(ep: Episode, gen_hash: str) -> dict:
     meta = {k: None for k in D.EPISODE_META_FIELDS}
-    meta.update(source=ep.task, kit_version=D._kit_version(), generator_config_hash=gen_hash, split="train")
+    meta.update(source=ep.task, kit_version=D.kit_version(), generator_config_hash=gen_hash, split="train")
     meta.update(ep.meta)
     return meta
 

@@ -85,3 +85,26 @@ def test_import_graph_reads_function_level_imports():
 def test_package_has_no_import_cycle():
     cycle = find_cycle(import_graph())
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def private_imports(source: str) -> list[str]:
+    """``module.name`` for every underscore name a module imports from a package module (``from x import _y``)."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom) and ((node.module or "").startswith("ntp_lite") or node.level):
+            found += [f"{node.module}.{a.name}" for a in node.names
+                      if a.name.startswith("_") and not (a.name.startswith("__") and a.name.endswith("__"))]
+    return found
+
+
+def test_private_imports_are_seen():
+    assert private_imports("from ntp_lite.dataset.read import _read_json, load\nfrom .x import _y") == [
+        "ntp_lite.dataset.read._read_json", "x._y"]
+    assert private_imports("from ntp_lite import __version__\nfrom os import _exit") == []
+
+
+def test_no_module_imports_another_modules_private_name():
+    """A name another module needs is that module's API: no underscore names cross a module boundary."""
+    leaks = [f"{p.relative_to(PKG.parent)}: {n}" for p in sorted(PKG.rglob("*.py"))
+             for n in private_imports(p.read_text())]
+    assert not leaks, leaks

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ntp_lite import layout
-from ntp_lite.dataset import _features
+from ntp_lite.dataset import feature_spec
 from ntp_lite.robot import build_model
 from ntp_lite.sim import DigitEnv, EnvConfig
 
@@ -42,7 +42,7 @@ def test_the_env_observation_is_the_layout():
     np.testing.assert_allclose(layout.field(obs, "command"), (0.3, 0.1, -0.2), atol=1e-6)
     np.testing.assert_allclose(layout.field(obs, "gravity"), (0, 0, -1), atol=0.05)
     assert env.observation_space.shape == (layout.OBS_DIM,) and env.action_space.shape == (layout.ACTION_DIM,)
-    feats = _features()
+    feats = feature_spec()
     assert feats["observation.state"]["names"] == layout.OBS_NAMES
     assert feats["action"]["names"] == layout.ACTION_NAMES
     env.close()

@@ -145,7 +145,7 @@ def test_repair_lr_swaps():
     pos = clean.pos.copy()
     swapped = np.zeros(clean.n_frames, bool)
     swapped[20:26] = swapped[50:53] = True
-    for a, b in M._LR_PAIRS[:5]:
+    for a, b in M.LR_PAIRS[:5]:
         pos[swapped, a], pos[swapped, b] = clean.pos[swapped, b], clean.pos[swapped, a]
     noisy = M.MotionClip(pos=pos, names=clean.names, valid=clean.valid, fps=clean.fps, source="video")
     fixed = M.repair_lr_swaps(noisy)
@@ -202,7 +202,7 @@ def test_amass_joints_and_approximate_fk(tmp_path):
     T, fps = 60, 30.0
     c = M.synthesize_gait(M.GaitConfig(duration_s=2.0, fps=fps), seed=0, kind="forward")
     smpl = np.zeros((T, 22, 3))
-    for j, kp in M._SMPL_TO_KP.items():
+    for j, kp in M.SMPL_TO_KP.items():
         smpl[:, j] = c.get(kp)[:T]
     p = tmp_path / "walk_poses.npz"
     np.savez(p, joints=smpl, mocap_framerate=fps, trans=np.zeros((T, 3)), poses=np.zeros((T, 156)))
@@ -244,7 +244,7 @@ def test_amass_malformed(tmp_path):
 def _phalp_doc(clip):
     """A PHALP-style dict from a clip: camera frame (x right, y down, z forward), camera 5 m in front."""
     doc = {}
-    inv = {v: k for k, v in M._OP25.items()}
+    inv = {v: k for k, v in M.OP25.items()}
     for t in range(clip.n_frames):
         j = np.zeros((45, 3))
         for kp, o in inv.items():

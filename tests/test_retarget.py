@@ -166,7 +166,7 @@ def test_block_tridiagonal_solver():
     g = rng.normal(size=T * n)
     D = np.array([H[i * n : (i + 1) * n, i * n : (i + 1) * n] for i in range(T)])
     O = np.array([H[i * n : (i + 1) * n, (i + 1) * n : (i + 2) * n] for i in range(T - 1)])
-    x = R._block_tridiag_solve(D, O, g.reshape(T, n)).ravel()
+    x = R.block_tridiag_solve(D, O, g.reshape(T, n)).ravel()
     np.testing.assert_allclose(H @ x, g, atol=1e-9)
 
 

@@ -51,8 +51,8 @@ from ntp_lite.dataset.format import (  # noqa: F401
     TIMESTAMP_TOLERANCE_S,
     VIDEO_FILES_SIZE_IN_MB,
     WRITER_VERSION,
-    _features,
-    _kit_version,
+    feature_spec,
+    kit_version,
 )
 from ntp_lite.dataset.generate import (  # noqa: F401
     GenerateResult,
@@ -90,7 +90,7 @@ from ntp_lite.layout import (  # noqa: F401  (the contract, re-exported for data
 
 def __getattr__(name: str):
     if name == "WindowDataset":  # built on first use (torch is imported only then)
-        from ntp_lite.dataset.trajectories import _window_dataset_class
+        from ntp_lite.dataset.trajectories import window_dataset_class
 
-        return _window_dataset_class()
+        return window_dataset_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

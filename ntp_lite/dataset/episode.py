@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow as pa
 
 from ntp_lite.config import NtpLiteError
-from ntp_lite.dataset.format import _JSON_META, EPISODE_META_FIELDS, SPLITS
+from ntp_lite.dataset.format import EPISODE_META_FIELDS, JSON_META, SPLITS
 from ntp_lite.layout import (
     ACTION_DIM,
     ACTION_SOURCES,
@@ -79,7 +79,7 @@ def _check_meta_value(key: str, value: Any, where: str) -> Any:
         return None
     kind = EPISODE_META_FIELDS[key]
     field = f"meta.{key}"
-    if key in _JSON_META:
+    if key in JSON_META:
         try:
             json.dumps(value, allow_nan=False)
         except (TypeError, ValueError) as e:

@@ -34,13 +34,13 @@ QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 #: Quantiles use a strided subsample above this many frames (mean/std/min/max stay exact).
 QUANTILE_MAX_FRAMES = 1_000_000
 
-_RUN_FILE = "meta/ntp_run.json"
-_SHARD_DIR = "meta/ntp_shards"
-_PARQUET_MAGIC = b"PAR1"
-_BYTES_PER_FRAME = (OBS_DIM + ACTION_DIM) * 4 + 1 + 4 + 4 * 8  # uncompressed estimate, for rolling files
+RUN_FILE = "meta/ntp_run.json"
+SHARD_DIR = "meta/ntp_shards"
+PARQUET_MAGIC = b"PAR1"
+BYTES_PER_FRAME = (OBS_DIM + ACTION_DIM) * 4 + 1 + 4 + 4 * 8  # uncompressed estimate, for rolling files
 
 
-def _features() -> dict[str, dict[str, Any]]:
+def feature_spec() -> dict[str, dict[str, Any]]:
     return {
         "observation.state": {"dtype": "float32", "shape": [OBS_DIM], "names": list(OBS_NAMES)},
         "action": {"dtype": "float32", "shape": [ACTION_DIM], "names": list(ACTION_NAMES)},
@@ -54,9 +54,9 @@ def _features() -> dict[str, dict[str, Any]]:
 
 
 #: ``info.json["features"]`` exactly as written (and required on read).
-FEATURES: dict[str, dict[str, Any]] = _features()
+FEATURES: dict[str, dict[str, Any]] = feature_spec()
 
-_DATA_SCHEMA = pa.schema(
+DATA_SCHEMA = pa.schema(
     [
         ("observation.state", pa.list_(pa.float32(), OBS_DIM)),
         ("action", pa.list_(pa.float32(), ACTION_DIM)),
@@ -90,10 +90,10 @@ EPISODE_META_FIELDS: dict[str, pa.DataType] = {
     "split": pa.string(),  # "train" / "val" / "test" (default "train")
     "licence": pa.string(),  # licence tag of the source data
 }
-_JSON_META = ("command_schedule",)
-_EXTRA_COLUMN = "ntp.extra"
+JSON_META = ("command_schedule",)
+EXTRA_COLUMN = "ntp.extra"
 
-_EPISODE_SCHEMA = pa.schema(
+EPISODE_SCHEMA = pa.schema(
     [
         ("episode_index", pa.int64()),
         ("tasks", pa.list_(pa.string())),
@@ -106,11 +106,11 @@ _EPISODE_SCHEMA = pa.schema(
         ("meta/episodes/file_index", pa.int64()),
     ]
     + [(f"ntp.{k}", t) for k, t in EPISODE_META_FIELDS.items()]
-    + [(_EXTRA_COLUMN, pa.string())]
+    + [(EXTRA_COLUMN, pa.string())]
 )
 
 
-def _kit_version() -> str:
+def kit_version() -> str:
     from ntp_lite import __version__
 
     return __version__

@@ -15,18 +15,18 @@ import pyarrow.parquet as pq
 
 from ntp_lite.config import atomic_write_text, config_hash, to_dict
 from ntp_lite.dataset.episode import DatasetError, Episode, check_episode, episode_seed
-from ntp_lite.dataset.format import _RUN_FILE, _SHARD_DIR, WRITER_VERSION
-from ntp_lite.dataset.read import _read_data_file, _read_episode_rows, _read_json
+from ntp_lite.dataset.format import RUN_FILE, SHARD_DIR, WRITER_VERSION
+from ntp_lite.dataset.read import read_data_file, read_episode_rows, read_json
 from ntp_lite.dataset.write import (
-    _check_config,
-    _file_loc,
-    _full_hash,
-    _json_bytes,
-    _ntp_block,
-    _write_metadata,
-    _write_part,
+    check_config,
     data_path,
     episodes_path,
+    file_loc,
+    full_hash,
+    json_bytes,
+    ntp_meta_block,
+    write_metadata,
+    write_part,
 )
 
 # ----------------------------------------------------------------------------------------------------
@@ -63,7 +63,7 @@ class GenerateResult:
 
 
 def _shard_manifest_path(root: Path, k: int) -> Path:
-    return root / _SHARD_DIR / f"shard-{k:05d}.json"
+    return root / SHARD_DIR / f"shard-{k:05d}.json"
 
 
 def _shard_complete(root: Path, k: int, run_hash: str) -> dict | None:
@@ -119,7 +119,7 @@ def _run_shard(
     e0, f0 = offsets if offsets is not None else (0, 0)
     frames = 0
     if kept:
-        _, frames = _write_part(root, k, kept, e0, f0, gen_hash)
+        _, frames = write_part(root, k, kept, e0, f0, gen_hash)
     else:  # an empty shard has no parquet files (LeRobot globs every parquet file)
         data_path(root, k).unlink(missing_ok=True)
         episodes_path(root, k).unlink(missing_ok=True)
@@ -134,7 +134,7 @@ def _run_shard(
         "frame_offset": f0,
         "records": records,
     }
-    atomic_write_text(_shard_manifest_path(root, k), _json_bytes(man))
+    atomic_write_text(_shard_manifest_path(root, k), json_bytes(man))
     return man
 
 
@@ -153,9 +153,9 @@ def _run_spec(config: Any, seed: int, n_episodes: int, shard_size: int, keep_fal
 
 
 def _claim_root(root: Path, spec: dict) -> None:
-    run_path = root / _RUN_FILE
+    run_path = root / RUN_FILE
     if run_path.exists():
-        old = _read_json(run_path)
+        old = read_json(run_path)
         for key in ("config_hash", "seed", "n_episodes", "shard_size", "keep_falls", "writer_version"):
             if old.get(key) != spec[key]:
                 raise DatasetError(
@@ -167,7 +167,7 @@ def _claim_root(root: Path, spec: dict) -> None:
         return
     if (root / "meta").exists() or (root / "data").exists():
         raise DatasetError(root, "root", "holds a dataset not made by generate(); use an empty folder")
-    atomic_write_text(run_path, _json_bytes(spec))
+    atomic_write_text(run_path, json_bytes(spec))
 
 
 def _check_int(name: str, value: Any, lo: int) -> int:
@@ -217,10 +217,10 @@ def generate(
             or not 0 <= shard[0] < shard[1]
         ):
             raise ValueError(f"shard: expected (i, n) with 0 <= i < n, got {shard!r}")
-    _check_config(config)
+    check_config(config)
     spec = _run_spec(config, seed, n_episodes, shard_size, bool(keep_falls))
     _claim_root(root, spec)
-    run_hash, gen_hash = spec["run_hash"], _full_hash(config)
+    run_hash, gen_hash = spec["run_hash"], full_hash(config)
     n_shards = math.ceil(n_episodes / shard_size)
     mine = [k for k in range(n_shards) if shard is None or k % shard[1] == shard[0]]
     manifests: dict[int, dict] = {}
@@ -293,19 +293,19 @@ def _finalize(root: Path, spec: dict, manifests: dict[int, dict], n_shards: int)
         stale = (man["episode_offset"], man["frame_offset"]) != (e0, f0)
         if man["episodes"]:
             ep_file, d_file = episodes_path(root, k), data_path(root, k)
-            rows = _read_episode_rows(ep_file, _file_loc(k))
-            part = _read_data_file(d_file, rows, ep_file)
+            rows = read_episode_rows(ep_file, file_loc(k))
+            part = read_data_file(d_file, rows, ep_file)
             if stale:  # written before the earlier shards' sizes were known: renumber through the same writer
-                _write_part(root, k, part, e0, f0, _full_hash(spec["config"]))
+                write_part(root, k, part, e0, f0, full_hash(spec["config"]))
             episodes += part
         if stale:
             man = {**man, "episode_offset": e0, "frame_offset": f0}
-            atomic_write_text(_shard_manifest_path(root, k), _json_bytes(man))
+            atomic_write_text(_shard_manifest_path(root, k), json_bytes(man))
             manifests[k] = man
         e0 += man["episodes"]
         f0 += man["frames"]
     records = [r for k in range(n_shards) for r in manifests[k]["records"]]
-    block = _ntp_block(
+    block = ntp_meta_block(
         spec["config"],
         generator="generate",
         seed=spec["seed"],
@@ -315,14 +315,14 @@ def _finalize(root: Path, spec: dict, manifests: dict[int, dict], n_shards: int)
         falls=sum(bool(r["fell"]) for r in records),
         dropped=sum(r["status"] != "kept" for r in records),
     )
-    _write_metadata(root, episodes, block)
+    write_metadata(root, episodes, block)
 
 
 def finalize(root: str | Path) -> GenerateResult:
     """Renumber shards (global ``episode_index``/``index``) and write ``info.json``, ``stats.json`` and
     ``tasks.parquet`` once every shard of the run under ``root`` is complete (after ``shard=(i, n)`` runs)."""
     root = Path(root)
-    spec = _read_json(root / _RUN_FILE)
+    spec = read_json(root / RUN_FILE)
     n_shards = math.ceil(spec["n_episodes"] / spec["shard_size"])
     manifests = {}
     for k in range(n_shards):

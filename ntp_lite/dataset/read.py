@@ -16,20 +16,20 @@ import pyarrow.parquet as pq
 
 from ntp_lite.dataset.episode import DatasetError, Episode
 from ntp_lite.dataset.format import (
-    _DATA_SCHEMA,
-    _EPISODE_SCHEMA,
-    _EXTRA_COLUMN,
-    _JSON_META,
-    _PARQUET_MAGIC,
     CODEBASE_VERSION,
     DATA_PATH,
+    DATA_SCHEMA,
     EPISODE_META_FIELDS,
+    EPISODE_SCHEMA,
+    EXTRA_COLUMN,
+    JSON_META,
+    PARQUET_MAGIC,
     QUANTILES,
     SPLITS,
     TIMESTAMP_TOLERANCE_S,
-    _features,
+    feature_spec,
 )
-from ntp_lite.dataset.stats import _episode_stats
+from ntp_lite.dataset.stats import episode_stats
 from ntp_lite.dataset.trajectories import TrajectoryDataset
 from ntp_lite.layout import (
     ACTION_DIM,
@@ -54,11 +54,11 @@ def _read_parquet(path: Path, schema: pa.Schema) -> pa.Table:
         size = fh.tell()
         fh.seek(max(size - 4, 0))
         tail = fh.read(4)
-    if head != _PARQUET_MAGIC:
+    if head != PARQUET_MAGIC:
         raise DatasetError(
             path, "<parquet magic>", f"not a parquet file (starts with {head!r}); a foreign file?"
         )
-    if tail != _PARQUET_MAGIC or size < 12:
+    if tail != PARQUET_MAGIC or size < 12:
         raise DatasetError(path, "<parquet footer>", f"truncated parquet file ({size} bytes, no footer)")
     try:
         table = pq.ParquetFile(path).read()
@@ -122,7 +122,7 @@ def _decode_meta(row: dict[str, Any], path: Path) -> dict[str, Any]:
     meta: dict[str, Any] = {}
     for key in EPISODE_META_FIELDS:
         value = row[f"ntp.{key}"]
-        if key in _JSON_META and value is not None:
+        if key in JSON_META and value is not None:
             try:
                 value = json.loads(value)
             except ValueError as e:
@@ -130,19 +130,19 @@ def _decode_meta(row: dict[str, Any], path: Path) -> dict[str, Any]:
                     path, f"ntp.{key}", f"episode {row['episode_index']}: bad JSON: {e}"
                 ) from None
         meta[key] = value
-    extra = row[_EXTRA_COLUMN]
+    extra = row[EXTRA_COLUMN]
     try:
         extra = json.loads(extra) if extra is not None else {}
     except ValueError as e:
-        raise DatasetError(path, _EXTRA_COLUMN, f"episode {row['episode_index']}: bad JSON: {e}") from None
+        raise DatasetError(path, EXTRA_COLUMN, f"episode {row['episode_index']}: bad JSON: {e}") from None
     if not isinstance(extra, dict):
-        raise DatasetError(path, _EXTRA_COLUMN, f"episode {row['episode_index']}: expected a JSON object")
+        raise DatasetError(path, EXTRA_COLUMN, f"episode {row['episode_index']}: expected a JSON object")
     meta.update(extra)
     return meta
 
 
-def _read_episode_rows(path: Path, loc: tuple[int, int]) -> list[dict[str, Any]]:
-    table = _read_parquet(path, _EPISODE_SCHEMA)
+def read_episode_rows(path: Path, loc: tuple[int, int]) -> list[dict[str, Any]]:
+    table = _read_parquet(path, EPISODE_SCHEMA)
     for name in (
         "episode_index",
         "tasks",
@@ -180,10 +180,10 @@ def _read_episode_rows(path: Path, loc: tuple[int, int]) -> list[dict[str, Any]]
     return rows
 
 
-def _read_data_file(path: Path, rows: Sequence[dict[str, Any]], ep_path: Path | str) -> list[Episode]:
+def read_data_file(path: Path, rows: Sequence[dict[str, Any]], ep_path: Path | str) -> list[Episode]:
     """Decode the frames of ``rows`` (episode-table rows, in order) from data file ``path``, checking every
     frame-level invariant against them."""
-    table = _read_parquet(path, _DATA_SCHEMA)
+    table = _read_parquet(path, DATA_SCHEMA)
     obs = _vector(table, "observation.state", OBS_DIM, path)
     action = _vector(table, "action", ACTION_DIM, path)
     has = _scalar(table, "has_action", path).astype(bool)
@@ -254,7 +254,7 @@ def _list_files(root: Path, sub: str) -> dict[tuple[int, int], Path]:
     return out
 
 
-def _read_json(path: Path) -> Any:
+def read_json(path: Path) -> Any:
     if not path.is_file():
         raise DatasetError(
             path,
@@ -291,7 +291,7 @@ def _check_info(info: Any, path: Path) -> None:
         raise DatasetError(path, "fps", f"expected {FPS}, got {info['fps']!r}")
     if info["data_path"] != DATA_PATH:
         raise DatasetError(path, "data_path", f"expected {DATA_PATH!r}, got {info['data_path']!r}")
-    feats, want = info["features"], _features()
+    feats, want = info["features"], feature_spec()
     if not isinstance(feats, dict) or set(feats) != set(want):
         got = sorted(feats) if isinstance(feats, dict) else feats
         raise DatasetError(path, "features", f"expected keys {sorted(want)}, got {got}")
@@ -344,13 +344,13 @@ def _load(root: Path) -> tuple[dict, dict | None, list[Episode]]:
     if not root.is_dir():
         raise DatasetError(root, "root", "no such folder")
     info_path = root / "meta/info.json"
-    info = _read_json(info_path)
+    info = read_json(info_path)
     _check_info(info, info_path)
     _check_tasks(root / "meta/tasks.parquet")
     ep_files = _list_files(root, "meta/episodes")
     rows: list[tuple[dict, Path]] = []
     for loc, p in ep_files.items():
-        rows += [(r, p) for r in _read_episode_rows(p, loc)]
+        rows += [(r, p) for r in read_episode_rows(p, loc)]
     frames = 0
     for i, (r, p) in enumerate(rows):
         if r["episode_index"] != i:
@@ -397,11 +397,11 @@ def _load(root: Path) -> tuple[dict, dict | None, list[Episode]]:
     episodes: list[Episode] = []
     for loc in order:
         group = by_file[loc]
-        episodes += _read_data_file(data_files[loc], [r for r, _ in group], group[0][1])
+        episodes += read_data_file(data_files[loc], [r for r, _ in group], group[0][1])
     stats_path = root / "meta/stats.json"
     stats = None
     if stats_path.exists():
-        stats = _read_json(stats_path)
+        stats = read_json(stats_path)
         _check_stats(stats, stats_path)
     return info, stats, episodes
 
@@ -416,7 +416,7 @@ def open_dataset(root: str | Path) -> TrajectoryDataset:
     root = Path(root)
     info, stats, episodes = _load(root)
     if stats is None:
-        stats = _episode_stats(episodes)
+        stats = episode_stats(episodes)
     return TrajectoryDataset(root, info, stats, episodes)
 
 

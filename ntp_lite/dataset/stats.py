@@ -49,7 +49,7 @@ def compute_stats(obs: np.ndarray, action: np.ndarray, has_action: np.ndarray) -
     return stats
 
 
-def _episode_stats(episodes: Sequence[Episode]) -> dict[str, dict[str, list]]:
+def episode_stats(episodes: Sequence[Episode]) -> dict[str, dict[str, list]]:
     if not episodes:
         return {}
     return compute_stats(
@@ -64,6 +64,6 @@ def combined_stats(datasets: Sequence[TrajectoryDataset]) -> dict[str, dict[str,
 
     Same format as ``meta/stats.json``. Quantiles are recomputed from the pooled frames, not averaged.
     """
-    return _episode_stats([ep for ds in datasets for ep in ds.episodes])
+    return episode_stats([ep for ds in datasets for ep in ds.episodes])
 
 

@@ -90,7 +90,7 @@ class TrajectoryDataset:
         Item: obs (K, 49) f32, action (K, 20) f32, has_action (K,) bool, valid (K,) bool, task_index () long.
         A window ending at t < K-1 is left-padded with zeros (valid and has_action False there).
         """
-        return _window_dataset_class()(self, K, episodes=episodes)
+        return window_dataset_class()(self, K, episodes=episodes)
 
 
 def _make_window_dataset_class():
@@ -162,7 +162,7 @@ def _make_window_dataset_class():
     return WindowDataset
 
 
-def _window_dataset_class():
+def window_dataset_class():
     # WindowDataset subclasses torch's Dataset; it is built on first use so importing this module stays cheap
     # (rollout workers never need torch). Cached as a module global, so pickling it by name works.
     cls = globals().get("WindowDataset")
@@ -173,7 +173,7 @@ def _window_dataset_class():
 
 def __getattr__(name: str):
     if name == "WindowDataset":
-        return _window_dataset_class()
+        return window_dataset_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

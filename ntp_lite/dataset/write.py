@@ -15,25 +15,25 @@ import pyarrow.parquet as pq
 from ntp_lite.config import atomic_write_bytes, atomic_write_text, config_hash, to_dict
 from ntp_lite.dataset.episode import DatasetError, Episode, check_episode
 from ntp_lite.dataset.format import (
-    _BYTES_PER_FRAME,
-    _DATA_SCHEMA,
-    _EPISODE_SCHEMA,
-    _EXTRA_COLUMN,
-    _JSON_META,
+    BYTES_PER_FRAME,
     CHUNKS_SIZE,
     CODEBASE_VERSION,
     DATA_FILES_SIZE_IN_MB,
     DATA_PATH,
+    DATA_SCHEMA,
     EPISODE_META_FIELDS,
+    EPISODE_SCHEMA,
     EPISODES_PATH,
+    EXTRA_COLUMN,
+    JSON_META,
     OBS_LAYOUT_VERSION,
     ROBOT_TYPE,
     VIDEO_FILES_SIZE_IN_MB,
     WRITER_VERSION,
-    _features,
-    _kit_version,
+    feature_spec,
+    kit_version,
 )
-from ntp_lite.dataset.stats import _episode_stats
+from ntp_lite.dataset.stats import episode_stats
 from ntp_lite.layout import (
     ACTION_DIM,
     FPS,
@@ -48,17 +48,17 @@ from ntp_lite.layout import (
 # ----------------------------------------------------------------------------------------------------
 
 
-def _file_loc(file_number: int) -> tuple[int, int]:
+def file_loc(file_number: int) -> tuple[int, int]:
     return file_number // CHUNKS_SIZE, file_number % CHUNKS_SIZE
 
 
 def data_path(root: str | Path, file_number: int) -> Path:
-    c, f = _file_loc(file_number)
+    c, f = file_loc(file_number)
     return Path(root) / DATA_PATH.format(chunk_index=c, file_index=f)
 
 
 def episodes_path(root: str | Path, file_number: int) -> Path:
-    c, f = _file_loc(file_number)
+    c, f = file_loc(file_number)
     return Path(root) / EPISODES_PATH.format(chunk_index=c, file_index=f)
 
 
@@ -90,13 +90,13 @@ def _frame_table(ep: Episode, episode_index: int, first_index: int) -> pa.Table:
         "index": pa.array(first_index + frame, type=pa.int64()),
         "task_index": pa.array(np.full(T, TASKS.index(ep.task), np.int64), type=pa.int64()),
     }
-    return pa.Table.from_pydict(cols, schema=_DATA_SCHEMA)
+    return pa.Table.from_pydict(cols, schema=DATA_SCHEMA)
 
 
 def _meta_row(ep: Episode, default_gen_hash: str) -> dict[str, Any]:
     meta = dict(ep.meta)
     meta["source"] = ep.task
-    meta.setdefault("kit_version", _kit_version())
+    meta.setdefault("kit_version", kit_version())
     if meta.get("generator_config_hash") is None:
         meta["generator_config_hash"] = default_gen_hash
     if meta.get("split") is None:
@@ -104,14 +104,14 @@ def _meta_row(ep: Episode, default_gen_hash: str) -> dict[str, Any]:
     row: dict[str, Any] = {}
     for key in EPISODE_META_FIELDS:
         value = meta.pop(key, None)
-        if key in _JSON_META and value is not None:
+        if key in JSON_META and value is not None:
             value = json.dumps(value, sort_keys=True, separators=(",", ":"))
         row[f"ntp.{key}"] = value
-    row[_EXTRA_COLUMN] = json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    row[EXTRA_COLUMN] = json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return row
 
 
-def _write_part(
+def write_part(
     root: Path,
     file_number: int,
     episodes: Sequence[Episode],
@@ -120,7 +120,7 @@ def _write_part(
     default_gen_hash: str,
 ) -> tuple[int, int]:
     """Write data file + episode file ``file_number`` (atomically). Returns (episodes, frames)."""
-    c, f = _file_loc(file_number)
+    c, f = file_loc(file_number)
     frames, rows = [], []
     index = frame_offset
     for j, ep in enumerate(episodes):
@@ -140,9 +140,9 @@ def _write_part(
         row.update(_meta_row(ep, default_gen_hash))
         rows.append(row)
         index += T
-    ep_table = pa.Table.from_pylist(rows, schema=_EPISODE_SCHEMA)
-    atomic_write_bytes(data_path(root, file_number), _parquet_bytes(frames, _DATA_SCHEMA))
-    atomic_write_bytes(episodes_path(root, file_number), _parquet_bytes([ep_table], _EPISODE_SCHEMA))
+    ep_table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
+    atomic_write_bytes(data_path(root, file_number), _parquet_bytes(frames, DATA_SCHEMA))
+    atomic_write_bytes(episodes_path(root, file_number), _parquet_bytes([ep_table], EPISODE_SCHEMA))
     return len(episodes), index - frame_offset
 
 
@@ -188,7 +188,7 @@ def _tasks_bytes() -> bytes:
     return _parquet_bytes([table], schema)
 
 
-def _json_bytes(obj: Any) -> str:
+def json_bytes(obj: Any) -> str:
     return json.dumps(obj, indent=4, allow_nan=False) + "\n"
 
 
@@ -206,14 +206,14 @@ def _info(total_episodes: int, total_frames: int, ntp_block: dict[str, Any]) -> 
         "splits": {"train": f"0:{total_episodes}"},
         "data_path": DATA_PATH,
         "video_path": None,
-        "features": _features(),
+        "features": feature_spec(),
         "ntp": ntp_block,
     }
 
 
-def _ntp_block(config: Any, **extra: Any) -> dict[str, Any]:
+def ntp_meta_block(config: Any, **extra: Any) -> dict[str, Any]:
     return {
-        "kit_version": _kit_version(),
+        "kit_version": kit_version(),
         "writer_version": WRITER_VERSION,
         "obs_layout_version": OBS_LAYOUT_VERSION,
         "joint_order_hash": JOINT_ORDER_HASH,
@@ -225,18 +225,18 @@ def _ntp_block(config: Any, **extra: Any) -> dict[str, Any]:
     }
 
 
-def _full_hash(config: Any) -> str:
+def full_hash(config: Any) -> str:
     return "sha256:" + config_hash(config, length=64)
 
 
-def _write_metadata(root: Path, episodes: Sequence[Episode], ntp_block: dict[str, Any]) -> None:
+def write_metadata(root: Path, episodes: Sequence[Episode], ntp_block: dict[str, Any]) -> None:
     total_frames = int(sum(ep.obs.shape[0] for ep in episodes))
     atomic_write_bytes(root / "meta/tasks.parquet", _tasks_bytes())
-    atomic_write_text(root / "meta/stats.json", _json_bytes(_episode_stats(episodes)))
-    atomic_write_text(root / "meta/info.json", _json_bytes(_info(len(episodes), total_frames, ntp_block)))
+    atomic_write_text(root / "meta/stats.json", json_bytes(episode_stats(episodes)))
+    atomic_write_text(root / "meta/info.json", json_bytes(_info(len(episodes), total_frames, ntp_block)))
 
 
-def _check_config(config: Any) -> Any:
+def check_config(config: Any) -> Any:
     try:
         json.dumps(to_dict(config), allow_nan=False, sort_keys=True)
     except (TypeError, ValueError) as e:
@@ -256,7 +256,7 @@ def write_dataset(
     removes ``root/data`` and ``root/meta`` first).
     """
     root = Path(root)
-    _check_config(config)
+    check_config(config)
     checked = [check_episode(ep, f"{root} (episode {i})") for i, ep in enumerate(episodes)]
     if (root / "meta").exists() or (root / "data").exists():
         if not overwrite:
@@ -271,18 +271,18 @@ def write_dataset(
     parts: list[list[Episode]] = []
     size = limit
     for ep in checked:
-        nbytes = ep.obs.shape[0] * _BYTES_PER_FRAME
+        nbytes = ep.obs.shape[0] * BYTES_PER_FRAME
         if size + nbytes > limit and (not parts or parts[-1]):
             parts.append([])
             size = 0
         parts[-1].append(ep)
         size += nbytes
-    gen_hash = _full_hash(config)
+    gen_hash = full_hash(config)
     e0 = f0 = 0
     for k, part in enumerate(parts):
-        n, frames = _write_part(root, k, part, e0, f0, gen_hash)
+        n, frames = write_part(root, k, part, e0, f0, gen_hash)
         e0, f0 = e0 + n, f0 + frames
-    _write_metadata(root, checked, _ntp_block(config, generator="write_dataset", seed=None))
+    write_metadata(root, checked, ntp_meta_block(config, generator="write_dataset", seed=None))
     return root
 
 

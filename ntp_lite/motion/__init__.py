@@ -16,8 +16,8 @@ Frame convention of every clip: right-handed, z up, metres; x is the initial wal
 # itself in the source registry (sources) when imported: a new source is one module + one import line here. This
 # package re-exports their API
 from ntp_lite.motion.amass import (  # noqa: F401
-    _SMPL_TO_KP,
     SMPL_PARENTS,
+    SMPL_TO_KP,
     load_amass,
     smpl_fk,
 )
@@ -26,11 +26,11 @@ from ntp_lite.motion.bvh import (  # noqa: F401
     load_bvh,
 )
 from ntp_lite.motion.clip import (  # noqa: F401
-    _LR_PAIRS,
     GRAVITY,
     KEYPOINTS,
     KP,
     LOADER_VERSION,
+    LR_PAIRS,
     MotionClip,
     MotionError,
     canonicalize,
@@ -47,7 +47,7 @@ from ntp_lite.motion.deepmimic import (  # noqa: F401
     load_deepmimic,
 )
 from ntp_lite.motion.phalp import (  # noqa: F401
-    _OP25,
+    OP25,
     load_phalp,
 )
 from ntp_lite.motion.sources import (  # noqa: F401

@@ -12,19 +12,19 @@ from ntp_lite.motion.clip import (
     KP,
     MotionClip,
     MotionError,
-    _add_heels,
-    _check_leg,
-    _file_meta,
-    _ground,
+    add_heels,
     canonicalize,
+    check_leg,
     estimate_contact,
+    file_meta,
+    put_on_floor,
 )
 from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
 # ---------------------------------------------------------------------------------------------------------------
 # AMASS .npz
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
-_SMPL_TO_KP = {
+SMPL_TO_KP = {
     0: "pelvis",
     1: "l_hip",
     2: "r_hip",
@@ -135,11 +135,11 @@ def load_amass(path: str | Path, trusted: bool = False, height: float = 1.72) ->
         raise MotionError(path, "poses", f"need >= 2 frames, got {T}")
     pos = np.zeros((T, len(KEYPOINTS), 3))
     valid = np.zeros((T, len(KEYPOINTS)), bool)
-    for j, kp in _SMPL_TO_KP.items():
+    for j, kp in SMPL_TO_KP.items():
         pos[:, KP[kp]], valid[:, KP[kp]] = J[:, j], True
-    _add_heels(pos, valid)
-    _check_leg(pos, path)
-    _ground(pos)
+    add_heels(pos, valid)
+    check_leg(pos, path)
+    put_on_floor(pos)
     clip = MotionClip(
         pos=pos,
         names=list(KEYPOINTS),
@@ -147,7 +147,7 @@ def load_amass(path: str | Path, trusted: bool = False, height: float = 1.72) ->
         fps=fps,
         source="mocap",
         origin=f"amass:{path.stem}",
-        meta=_file_meta(path, "user-supplied (AMASS licence)", method=method),
+        meta=file_meta(path, "user-supplied (AMASS licence)", method=method),
     )
     clip = canonicalize(clip)
     clip.contact = estimate_contact(clip)

@@ -11,13 +11,13 @@ from ntp_lite.motion.clip import (
     KP,
     MotionClip,
     MotionError,
-    _add_heels,
-    _check_leg,
-    _euler,
-    _file_meta,
-    _ground,
+    add_heels,
     canonicalize,
+    check_leg,
     estimate_contact,
+    euler_rotation,
+    file_meta,
+    put_on_floor,
 )
 from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
@@ -129,7 +129,7 @@ def load_bvh(path: str | Path, unit: str | float = "auto", up: str = "y") -> Mot
             if c.endswith("position"):
                 local_p[:, "XYZ".index(c[0])] += v
             elif c.endswith("rotation"):
-                R = R @ _euler(c[0].lower(), np.deg2rad(v))
+                R = R @ euler_rotation(c[0].lower(), np.deg2rad(v))
             else:
                 raise MotionError(path, f"{name}.CHANNELS", f"unknown channel {c!r}")
         if parent < 0:
@@ -169,13 +169,13 @@ def load_bvh(path: str | Path, unit: str | float = "auto", up: str = "y") -> Mot
         unit = fits[0]
     scale = BVH_UNITS[unit] if isinstance(unit, str) else float(unit)
     pos = pos * scale
-    _check_leg(pos, path)
+    check_leg(pos, path)
     for s in "lr":  # a skeleton without toes gets one ahead of and below the ankle
         if not valid[0, KP[f"{s}_toe"]]:
             pos[:, KP[f"{s}_toe"]] = pos[:, KP[f"{s}_ankle"]] + np.array([0.13, 0, -0.06])
             valid[:, KP[f"{s}_toe"]] = True
-    _add_heels(pos, valid)
-    _ground(pos)
+    add_heels(pos, valid)
+    put_on_floor(pos)
     clip = MotionClip(
         pos=pos,
         names=list(KEYPOINTS),
@@ -183,7 +183,7 @@ def load_bvh(path: str | Path, unit: str | float = "auto", up: str = "y") -> Mot
         fps=1.0 / frame_time,
         source="mocap",
         origin=f"bvh:{path.name}",
-        meta=_file_meta(path, "user-supplied", unit=str(unit), up=up),
+        meta=file_meta(path, "user-supplied", unit=str(unit), up=up),
     )
     clip = canonicalize(clip)
     clip.contact = estimate_contact(clip)

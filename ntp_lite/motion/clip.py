@@ -36,7 +36,7 @@ KEYPOINTS: tuple[str, ...] = (
     "r_wrist",
 )
 KP = {n: i for i, n in enumerate(KEYPOINTS)}
-_LR_PAIRS = [
+LR_PAIRS = [
     (KP[f"l_{n}"], KP[f"r_{n}"])
     for n in ("hip", "knee", "ankle", "heel", "toe", "shoulder", "elbow", "wrist")
 ]
@@ -123,7 +123,7 @@ class MotionClip:
 
 # ---------------------------------------------------------------------------------------------------------------
 # Small geometry helpers (rotations in ntp_lite.geometry)
-def _euler(axis: str, a):
+def euler_rotation(axis: str, a):
     return {"x": rx, "y": ry, "z": rz}[axis](a)
 
 
@@ -186,7 +186,7 @@ def resample(clip: MotionClip, fps: float) -> MotionClip:
     return dataclasses.replace(clip, pos=pos.astype(np.float32), valid=valid, fps=float(fps), contact=contact)
 
 
-def _file_meta(path: Path, licence: str, **extra) -> dict:
+def file_meta(path: Path, licence: str, **extra) -> dict:
     return {
         "file": path.name,
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
@@ -196,7 +196,7 @@ def _file_meta(path: Path, licence: str, **extra) -> dict:
     }
 
 
-def _add_heels(pos: np.ndarray, valid: np.ndarray) -> None:
+def add_heels(pos: np.ndarray, valid: np.ndarray) -> None:
     """Heels, in place: behind each ankle (0.35 of the toe-to-ankle offset, horizontally) at the toe's sole level."""
     for s in "lr":
         a, t = pos[:, KP[f"{s}_ankle"]], pos[:, KP[f"{s}_toe"]]
@@ -206,13 +206,13 @@ def _add_heels(pos: np.ndarray, valid: np.ndarray) -> None:
         valid[:, KP[f"{s}_heel"]] = True
 
 
-def _ground(pos: np.ndarray) -> None:
+def put_on_floor(pos: np.ndarray) -> None:
     """Shift z in place so the 5th percentile of the lowest heel/toe point per frame is the floor (z = 0)."""
     low = pos[:, [KP["l_heel"], KP["l_toe"], KP["r_heel"], KP["r_toe"]], 2].min(axis=1)
     pos[..., 2] -= np.percentile(low, 5)
 
 
-def _check_leg(pos: np.ndarray, path, where: str = "units") -> float:
+def check_leg(pos: np.ndarray, path, where: str = "units") -> float:
     leg = np.median(np.linalg.norm(pos[:, KP["l_hip"]] - pos[:, KP["l_ankle"]], axis=1))
     if not (0.6 <= leg <= 1.1):
         raise MotionError(
@@ -230,7 +230,7 @@ def repair_lr_swaps(clip: MotionClip, margin: float = 0.8) -> MotionClip:
     with the input on most frames is kept globally. ``meta["lr_swaps_repaired"]`` is
     the number of frames relabelled."""
     c = clip.full()
-    pairs = _LR_PAIRS[:5]
+    pairs = LR_PAIRS[:5]
     li, ri = [a for a, _ in pairs], [b for _, b in pairs]
     ok = c.valid[:, li + ri].all(1)
     pos = c.pos.astype(float)

@@ -13,10 +13,10 @@ from ntp_lite.motion.clip import (
     KP,
     MotionClip,
     MotionError,
-    _file_meta,
-    _ground,
     canonicalize,
     estimate_contact,
+    file_meta,
+    put_on_floor,
 )
 from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
@@ -85,7 +85,7 @@ def load_deepmimic(name_or_path: str | Path = "walk", strides: int = 4) -> Motio
     pos = _deepmimic_fk(tiled)
     # DeepMimic (x fwd, y up, z right) -> kit (x fwd, y left, z up): (x, y, z) -> (x, -z, y)
     pos = np.stack([pos[..., 0], -pos[..., 2], pos[..., 1]], -1)
-    _ground(pos)
+    put_on_floor(pos)
     label = str(name_or_path) if str(name_or_path) in DEEPMIMIC_CLIPS else Path(path).stem
     clip = MotionClip(
         pos=pos,
@@ -94,7 +94,7 @@ def load_deepmimic(name_or_path: str | Path = "walk", strides: int = 4) -> Motio
         fps=1.0 / dt,
         source="mocap",
         origin=f"deepmimic:{label}",
-        meta=_file_meta(Path(path), DEEPMIMIC_LICENCE, strides=strides),
+        meta=file_meta(Path(path), DEEPMIMIC_LICENCE, strides=strides),
     )
     clip = canonicalize(clip)
     clip.contact = estimate_contact(clip)

@@ -12,16 +12,16 @@ from ntp_lite.motion.clip import (
     KP,
     MotionClip,
     MotionError,
-    _check_leg,
-    _file_meta,
     canonicalize,
+    check_leg,
     estimate_contact,
+    file_meta,
 )
 from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 
 # ---------------------------------------------------------------------------------------------------------------
 # PHALP / 4D-Humans .pkl
-_OP25 = {
+OP25 = {
     8: "pelvis",
     12: "l_hip",
     9: "r_hip",
@@ -106,7 +106,7 @@ def load_phalp(
     pos = np.zeros((T, len(KEYPOINTS), 3))
     valid = np.zeros((T, len(KEYPOINTS)), bool)
     for fi, (j, ghost) in fr.items():
-        for o, kp in _OP25.items():
+        for o, kp in OP25.items():
             pos[fi - f0, KP[kp]] = j[o]
             valid[fi - f0, KP[kp]] = not ghost and np.isfinite(j[o]).all()
     # camera (x right, y down, z forward) -> (z, -x, -y): x away from the camera, z up (right-handed)
@@ -119,7 +119,7 @@ def load_phalp(
     if not valid[:, KP["l_hip"]].any():
         raise MotionError(path, "3d_joints", f"track {track} has no detected (non-ghost) frame")
     ok = valid[:, KP["l_hip"]] & valid[:, KP["l_ankle"]]
-    _check_leg(pos[ok], path, "3d_joints")
+    check_leg(pos[ok], path, "3d_joints")
     clip = MotionClip(
         pos=pos,
         names=list(KEYPOINTS),
@@ -127,7 +127,7 @@ def load_phalp(
         fps=float(fps),
         source="video",
         origin=f"phalp:{path.stem}/{track}",
-        meta=_file_meta(path, "user-supplied video", track=int(track)),
+        meta=file_meta(path, "user-supplied video", track=int(track)),
     )
     clip = canonicalize(clip)
     clip.contact = estimate_contact(clip)

@@ -9,7 +9,7 @@ import numpy as np
 
 from ntp_lite.config import Presets, param
 from ntp_lite.geometry import rodrigues
-from ntp_lite.motion.clip import _LR_PAIRS, KP, MotionClip, resample
+from ntp_lite.motion.clip import KP, LR_PAIRS, MotionClip, resample
 from ntp_lite.motion.sources import ClipRequest, MotionSource, register
 from ntp_lite.motion.synthetic import gait_clip
 
@@ -113,7 +113,7 @@ def emulate_video(clip: MotionClip, cfg: VideoNoiseConfig | None = None, seed: i
     while t < T:
         if rng.random() < cfg.swap_rate:
             L = int(rng.integers(cfg.swap_len[0], cfg.swap_len[1] + 1))
-            for a, b in _LR_PAIRS[:5]:
+            for a, b in LR_PAIRS[:5]:
                 pos[t : t + L, [a, b]] = pos[t : t + L, [b, a]]
             swaps.append([t, min(T, t + L)])
             t += L

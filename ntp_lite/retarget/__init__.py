@@ -25,7 +25,7 @@ ankles -> toe-pitch joints, shoulders, elbows, wrists -> hand sites) and valid f
 # the targets (scaling), the solver and its numerics, what its trajectories look like (observations, rendering) and
 # the stage; the package re-exports them
 from ntp_lite.retarget.numerics import (  # noqa: F401
-    _block_tridiag_solve,
+    block_tridiag_solve,
     limit_blas_threads,
     robust_rho,
     robust_weights,

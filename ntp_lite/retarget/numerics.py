@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def _skew_many(v):
+def skew_many(v):
     """(..., 3) -> (..., 3, 3) cross-product matrices."""
     z = np.zeros(v.shape[:-1])
     return np.stack(
@@ -19,7 +19,7 @@ def _skew_many(v):
     )
 
 
-def _log3_many(E, jac=True):
+def log3_many(E, jac=True):
     """Rotation vectors (N, 3) of rotation matrices (N, 3, 3) and, with ``jac``, Pinocchio's Jlog3 (N, 3, 3)."""
     tr = np.clip((np.trace(E, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
     th = np.arccos(tr)
@@ -36,7 +36,7 @@ def _log3_many(E, jac=True):
             w[i] = pin.log3(E[i])
     if not jac:
         return w, None
-    W = _skew_many(w)
+    W = skew_many(w)
     th2 = np.where(small, 1.0, th**2)
     c = np.where(small, 1.0 / 12.0, 1.0 / th2 - (1 + np.cos(th)) / (2 * np.where(small, 1.0, th * s)))
     JL = np.eye(3) + 0.5 * W + c[..., None, None] * (W @ W)
@@ -62,7 +62,7 @@ def robust_rho(err: np.ndarray, scale: float, kind: str = "huber") -> np.ndarray
     return np.where(err <= scale, err**2, 2 * scale * err - scale**2)
 
 
-def _block_tridiag_solve(D: np.ndarray, O: np.ndarray, g: np.ndarray) -> np.ndarray:
+def block_tridiag_solve(D: np.ndarray, O: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Solve H x = g for a symmetric positive-definite block-tridiagonal H by block Cholesky (LAPACK potrf /
     trsm / trsv per block; about 3x faster here than ``scipy.linalg.solveh_banded`` on the same matrix, whose
     band of half-width 2n - 1 is mostly zero).

@@ -15,22 +15,22 @@ from ntp_lite.geometry import quat_xyzw_to_mat, rz
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import MotionClip
 from ntp_lite.retarget.numerics import (
-    _block_tridiag_solve,
-    _log3_many,
-    _skew_many,
+    block_tridiag_solve,
     limit_blas_threads,
+    log3_many,
     robust_rho,
     robust_weights,
+    skew_many,
 )
 from ntp_lite.retarget.targets import (
-    _FOOT_CORNERS,
     ARM_POINTS,
+    FOOT_CORNERS,
     LEG_POINTS,
     TRACKED,
     VELOCITY_LIMITS,
     RetargetError,
     Targets,
-    _fill,
+    fill_invalid,
     scale_targets,
     time_scale_clip,
 )
@@ -142,7 +142,7 @@ class _BatchFK:
                 raise RetargetError(f"batch FK expects revolute joints, joint {m.names[j]!r} has nv {m.nvs[j]}")
             a = data.oMi[j].rotation.T @ data.J[3:, m.idx_vs[j]]
             self.axis[j] = a / np.linalg.norm(a)
-        K = _skew_many(self.axis)
+        K = skew_many(self.axis)
         self.K, self.K2 = K, K @ K
         depth = np.zeros(m.njoints, int)
         for j in range(2, m.njoints):
@@ -188,7 +188,7 @@ class _BatchFK:
         # free flyer: v_p = R_b v + (R_b w) x (p - p_b)
         Rb = oR[:, 1]
         J[:, :, :3, 0:3] = Rb[:, None]
-        J[:, :, :3, 3:6] = -_skew_many(P - op[:, 1, None]) @ Rb[:, None]
+        J[:, :, :3, 3:6] = -skew_many(P - op[:, 1, None]) @ Rb[:, None]
         J[:, :, 3:, 3:6] = Rb[:, None]
         return P, R, J
 
@@ -333,7 +333,7 @@ class Retargeter:
         if Jr is None:
             return mids, None
         Jf = Jr[:, 11:13]
-        return mids, Jf[:, :, :3] - np.einsum("tfij,tfjk->tfik", _skew_many(off), Jf[:, :, 3:])
+        return mids, Jf[:, :, :3] - np.einsum("tfij,tfjk->tfik", skew_many(off), Jf[:, :, 3:])
 
     # -- per-frame residuals (vectorised over frames) -----------------------------------------------------------
     def frame_terms(self, Q, tg: Targets, kin=None, jac: bool = True, robust: float = 0.0, rw=None):
@@ -362,11 +362,11 @@ class Retargeter:
         # torso: yaw to the heading, roll/pitch upright; feet: yaw from heel -> toe, flat in stance
         Rz = rz(tg.torso_yaw[:T])
         E_t = np.einsum("tji,tjk->tik", Rz, R[:, 0])
-        e_t, JL_t = _log3_many(E_t, jac)
+        e_t, JL_t = log3_many(E_t, jac)
         wt = np.sqrt([cfg.w_torso_tilt, cfg.w_torso_tilt, cfg.w_torso_yaw])
         r_tor = wt * e_t
         Ef = np.einsum("tfji,tfjk->tfik", rz(tg.foot_yaw[:T]), R[:, 1:])
-        e_f, JL_f = _log3_many(Ef.reshape(T * 2, 3, 3), jac)
+        e_f, JL_f = log3_many(Ef.reshape(T * 2, 3, 3), jac)
         stance = tg.contact[:T].astype(float)
         wfl = np.where(stance > 0, np.sqrt(cfg.w_foot_flat), np.sqrt(cfg.w_foot_swing))
         wf = np.stack([wfl, wfl, np.full_like(wfl, np.sqrt(cfg.w_foot_yaw))], -1)  # (T, 2, 3)
@@ -375,7 +375,7 @@ class Retargeter:
         ws = np.sqrt(cfg.w_stance_height) * stance
         r_st = ws * mids[:, :, 2]
         # sole corners below the ground (hinge)
-        off = np.einsum("tfij,cj->tfci", R[:, 1:], _FOOT_CORNERS)  # (T, 2, 4, 3)
+        off = np.einsum("tfij,cj->tfci", R[:, 1:], FOOT_CORNERS)  # (T, 2, 4, 3)
         cz = P[:, 11:13, None, 2] + off[..., 2]
         pen = cz < 0
         wp = np.sqrt(cfg.w_penetration)
@@ -423,7 +423,7 @@ class Retargeter:
         T = tg.n_frames
         Q = np.repeat(self.q_stand[None], T, 0)
         ok = tg.point_valid[:, 0] & tg.point_valid[:, 1]
-        hm = _fill(0.5 * (tg.points[:, 0] + tg.points[:, 1]), ok)
+        hm = fill_invalid(0.5 * (tg.points[:, 0] + tg.points[:, 1]), ok)
         Q[:, 0:3] = hm + np.array([0.0, 0.0, 0.118])
         yaw = tg.torso_yaw
         Q[:, 3:7] = np.stack([np.zeros(T), np.zeros(T), np.sin(yaw / 2), np.cos(yaw / 2)], -1)  # (x, y, z, w)
@@ -565,7 +565,7 @@ class Retargeter:
             for _ in range(6):
                 Dm = D.copy()
                 Dm[:, idx, idx] += mu * (1.0 + D[:, idx, idx]) + 1e-9
-                step = -_block_tridiag_solve(Dm, O, g)
+                step = -block_tridiag_solve(Dm, O, g)
                 Qn = self.clamp(self.integrate_many(Q, step[:, :26]))
                 Vn = V + step[:, 26:]
                 tn = self.traj_terms(Qn, Vn, tg, robust=robust, lam_a=lam_a)  # linearised at the trial point
@@ -657,5 +657,5 @@ class Retargeter:
     def lowest_corners(self, Q):
         """(T, 2) height of the lowest sole corner of each foot."""
         P, R, _ = self.kinematics(Q, jac=False)
-        z = P[:, 11:13, None, 2] + np.einsum("tfij,cj->tfci", R[:, 1:], _FOOT_CORNERS)[..., 2]
+        z = P[:, 11:13, None, 2] + np.einsum("tfij,cj->tfci", R[:, 1:], FOOT_CORNERS)[..., 2]
         return z.min(axis=2)

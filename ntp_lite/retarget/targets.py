@@ -47,7 +47,7 @@ _DIGIT_SHOULDER_W = 0.240
 _DIGIT_TORSO = 0.518
 _DIGIT_UPPER_ARM = 0.380
 _DIGIT_FOREARM = 0.353
-_FOOT_CORNERS = np.array([[sx * 0.1175 - 0.0016, sy * 0.040, -0.066] for sx in (-1, 1) for sy in (-1, 1)])
+FOOT_CORNERS = np.array([[sx * 0.1175 - 0.0016, sy * 0.040, -0.066] for sx in (-1, 1) for sy in (-1, 1)])
 
 
 class RetargetError(NtpLiteError, RuntimeError):
@@ -78,7 +78,7 @@ def _smooth(x, sigma):
     return gaussian_filter1d(x, sigma, axis=0, mode="nearest") if sigma > 0 else x
 
 
-def _fill(x, ok):
+def fill_invalid(x, ok):
     """Linear interpolation of (T, ...) ``x`` over frames where ``ok`` is False (edges: nearest)."""
     if ok.all() or not ok.any():
         return x
@@ -134,7 +134,7 @@ def scale_targets(clip: MotionClip, fps: float = 50.0, fix_swaps: bool = False) 
         leg = np.linalg.norm(P[ok_leg, KP["l_hip"]] - P[ok_leg, KP["l_ankle"]], axis=1)
     s_leg = _DIGIT_LEG / float(np.median(leg))
     # fill short gaps so every frame has a heading (tracking weights stay 0 on invalid frames)
-    Pf = _fill(P, ok_leg)
+    Pf = fill_invalid(P, ok_leg)
     hipmid = 0.5 * (Pf[:, KP["l_hip"]] + Pf[:, KP["r_hip"]])
     left = Pf[:, KP["l_hip"]] - Pf[:, KP["r_hip"]]
     yaw = np.unwrap(np.arctan2(-left[:, 0], left[:, 1]))
@@ -193,7 +193,7 @@ def scale_targets(clip: MotionClip, fps: float = 50.0, fix_swaps: bool = False) 
             valid[:, i_wr] = ok_sh & ok_w
     foot_yaw = np.zeros((c.n_frames, 2))
     for i, s in enumerate("lr"):
-        d = _fill(P[:, KP[f"{s}_toe"]] - P[:, KP[f"{s}_heel"]], V[:, KP[f"{s}_toe"]] & V[:, KP[f"{s}_heel"]])
+        d = fill_invalid(P[:, KP[f"{s}_toe"]] - P[:, KP[f"{s}_heel"]], V[:, KP[f"{s}_toe"]] & V[:, KP[f"{s}_heel"]])
         fy = np.arctan2(d[:, 1], d[:, 0])
         foot_yaw[:, i] = yaw + np.angle(np.exp(1j * (fy - yaw)))
         foot_yaw[:, i] = _smooth(foot_yaw[:, i], 1.0)
