@@ -27,7 +27,7 @@ STAGES: dict[str, tuple[str, str]] = {
     "select": ("ntp_lite.selection", "choose among a run's kept checkpoints by closed-loop validation"),
     "evaluate": ("ntp_lite.evaluate", "closed-loop tracking-error evaluation of a policy"),
     "study": ("ntp_lite.studies", "the paper's studies (ablations, scaling, action-free data, seeds, correlation)"),
-    "ship": ("ntp_lite.policy", "ship a trained checkpoint inside the package as the default student"),
+    "ship": ("ntp_lite.ship", "ship a trained checkpoint inside the package as the default student"),
     "reproduce": ("ntp_lite.reproduce", "run every built stage of a preset end to end"),
     "demo": ("ntp_lite.demo", "the teacher and the shipped student on one command: a GIF and their tracking errors"),
     "bench": ("ntp_lite.bench", "benchmarks, each printed as a ratio to a reference from the same run"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -139,12 +140,14 @@ def test_policy_snapshots_the_weights_at_reset(normalizer):
 # the shipped default student
 @pytest.fixture()
 def shipped_here(tmp_path, monkeypatch):
-    """Point the package's shipped-weights location at a temporary folder."""
+    """Point the package's shipped-weights location at a temporary folder; the ship stage and those paths."""
     import ntp_lite.policy as pol
+    import ntp_lite.ship as ship
 
     monkeypatch.setattr(pol, "PRETRAINED_WEIGHTS", tmp_path / "weights" / "student_default.safetensors")
     monkeypatch.setattr(pol, "PRETRAINED_RECORD", tmp_path / "weights" / "student_default.json")
-    return pol
+    return SimpleNamespace(ship=ship.ship, ship_results=ship.ship_results, run_cli=ship.run_cli,
+                           PRETRAINED_WEIGHTS=pol.PRETRAINED_WEIGHTS, PRETRAINED_RECORD=pol.PRETRAINED_RECORD)
 
 
 def test_ship_then_pretrained_loads_the_same_policy(tmp_path, normalizer, shipped_here):
