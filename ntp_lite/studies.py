@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, atomic_write_text, for_preset, preset_name
+from ntp_lite.config import ConfigError, atomic_write_text, config_hash, for_preset, preset_name
 from ntp_lite.motion import SOURCES as MOTION_SOURCES
 
 DATA_SOURCES = ("teacher", "model_based", "synthetic", "deepmimic", "video")  # complete first, then obs-only
@@ -102,27 +102,35 @@ def rows(study: str) -> list[Row]:
     return table[study]
 
 
-def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list[str]:
-    """The row's dataset folders, built by the rollout / retarget stages where missing."""
+def data_configs(row: Row, preset: str) -> list[tuple[str, object]]:
+    """The row's data as (stage, config) pairs: ``rollout`` with a ``RolloutConfig`` or ``retarget`` with a
+    ``RetargetRunConfig``, one per source, resolved from the preset."""
     from ntp_lite import rollouts  # the stages load torch / MuJoCo: imported when a row runs
     from ntp_lite.retarget import stage as retarget
 
-    paths = []
+    out = []
     for src in row.sources:
         if src in ("teacher", "model_based"):
             cfg = rollouts.RolloutConfig.for_source(src, preset)
             base = TINY_TEACHER_EPISODES if preset == "tiny" and src == "teacher" else cfg.episodes
             # at least 2 teacher episodes: training holds whole episodes out for its prediction error
             n = max(2, int(round(base * (row.data_scale if src == "teacher" else 1.0))))
-            paths.append(rollouts.run(dataclasses.replace(cfg, episodes=n), out, seed=seed, jobs=jobs,
-                                      progress=False)["dataset"])
+            out.append(("rollout", dataclasses.replace(cfg, episodes=n)))
         elif src in MOTION_SOURCES:  # any registered motion source, retargeted
-            cfg = dataclasses.replace(for_preset(retarget.RetargetRunConfig, preset), source=src)
-            paths.append(retarget.run(cfg, out, seed=seed, jobs=jobs)["dataset"])
+            out.append(("retarget", dataclasses.replace(for_preset(retarget.RetargetRunConfig, preset), source=src)))
         else:
             raise ConfigError(f"Row.sources: unknown source {src!r}; expected 'teacher', 'model_based' or one of "
                               f"{tuple(MOTION_SOURCES)}")
-    return paths
+    return out
+
+
+def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list[str]:
+    """The row's dataset folders, built by the rollout / retarget stages where missing."""
+    from ntp_lite import rollouts
+    from ntp_lite.retarget import stage as retarget
+
+    return [(rollouts.run(cfg, out, seed=seed, jobs=jobs, progress=False) if stage == "rollout"
+             else retarget.run(cfg, out, seed=seed, jobs=jobs))["dataset"] for stage, cfg in data_configs(row, preset)]
 
 
 def train_config(row: Row, preset: str):
@@ -179,36 +187,192 @@ def correlation(results: list[dict], *, bootstrap: int = 2000, seed: int = 0) ->
     return {"pearson_r": r_of(pairs), "pearson_r_ci95": ci, "models": len(pairs)}
 
 
+def plan(study: str, seeds: tuple[int, ...] | None = None) -> list[Row]:
+    """The rows of ``study``, each at every training seed of ``seeds`` (None: at its own ``Row.seed``), rows that
+    resolve to the same config once (``seeds`` of the ``seeds`` study, e.g., are its rows already)."""
+    out, seen = [], set()
+    for row in rows(study):
+        for s in (row.seed,) if seeds is None else seeds:
+            r = dataclasses.replace(row, seed=int(s))
+            key = (r.name, _config_key(r))
+            if key not in seen:
+                seen.add(key)
+                out.append(r)
+    return out
+
+
+def _config_key(row: Row) -> str:
+    return json.dumps(dataclasses.asdict(dataclasses.replace(row, name="")), sort_keys=True)
+
+
+def row_hash(row: Row, preset: str, seed: int) -> str:
+    """The hash of what makes a row's numbers: the preset, its resolved data, training and evaluation configs, its
+    scenarios, the data seed and the training seed (not its name). A shipped row whose hash the code no longer
+    produces is stale (:func:`stale_rows`)."""
+    from ntp_lite import evaluate
+
+    return config_hash({"preset": preset, "data": data_configs(row, preset), "train": train_config(row, preset),
+                        "eval": for_preset(evaluate.EvalConfig, preset), "scenarios": list(row.scenarios),
+                        "seed": seed, "training_seed": row.seed})
+
+
+# --- rows shipped with the kit ---------------------------------------------------------------------------------
+#: finished rows of the studies, one JSON object per line, with the hash, commit, machine and wall time that made them
+SHIPPED_ROWS = Path(__file__).resolve().parent / "results" / "study_rows.jsonl"
+
+
+def shipped_rows(path: str | Path | None = None) -> list[dict]:
+    """The shipped rows (``SHIPPED_ROWS`` unless ``path``); an unreadable line is an error naming the file and line."""
+    path = Path(path or SHIPPED_ROWS)
+    if not path.is_file():
+        return []
+    out = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise ConfigError(f"{path}: line {i}: not a JSON row ({e})") from None
+    return out
+
+
+def stale_rows(path: str | Path | None = None) -> list[dict]:
+    """The shipped rows the current code would not reproduce: their study or row is gone, or the row's config hash
+    (:func:`row_hash`) at their preset, data seed and training seed differs from the one they were made with."""
+    stale = []
+    for r in shipped_rows(path):
+        match = [x for x in rows(r["study"]) if x.name == r.get("row")] if r.get("study") in STUDIES else []
+        current = (row_hash(dataclasses.replace(match[0], seed=r["training_seed"]), r["preset"], r["seed"])
+                   if match else None)
+        if current != r.get("config_hash"):
+            stale.append({**r, "current_hash": current})
+    return stale
+
+
+def ship_rows(summary: dict, path: str | Path | None = None) -> Path:
+    """Write a study's finished rows into the shipped file (a row with the same config hash is replaced)."""
+    path = Path(path or SHIPPED_ROWS)
+    new = [r for r in summary["rows"] if r.get("source") != "shipped"]
+    hashes = {r["config_hash"] for r in new}
+    kept = [r for r in shipped_rows(path) if r.get("config_hash") not in hashes]
+    lines = [json.dumps(r, sort_keys=True, default=str) for r in kept + new]
+    atomic_write_text(path, "".join(line + "\n" for line in lines))
+    return path
+
+
+def provenance() -> dict:
+    """The commit (when the package sits in a git checkout) and the machine a row runs on."""
+    import os
+    import platform
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, text=True,
+                                capture_output=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"commit": commit, "machine": f"{cpu}, {os.cpu_count()} cores"}
+
+
+# --- running a study ---------------------------------------------------------------------------------------------
+EXECUTORS = ("local", "submitit-local", "slurm")
+
+
+def _map(fn, calls: list[tuple], executor: str, folder: Path, partition: str | None, timeout_min: int) -> list:
+    """``[fn(*c) for c in calls]``, here (``local``) or as jobs of submitit's local or Slurm executor."""
+    if executor == "local" or not calls:
+        return [fn(*c) for c in calls]
+    import submitit
+
+    ex = submitit.AutoExecutor(folder=folder, cluster="local" if executor == "submitit-local" else "slurm")
+    ex.update_parameters(timeout_min=timeout_min, name="ntp_lite-study",
+                         **({"slurm_partition": partition} if executor == "slurm" else {}))
+    return [job.result() for job in ex.map_array(fn, *map(list, zip(*calls, strict=True)))]
+
+
 def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0, jobs: int = 1,
-        limit: int | None = None) -> dict:
+        limit: int | None = None, seeds: tuple[int, ...] | None = None, executor: str = "local",
+        partition: str | None = None, use_shipped: bool = True, timeout_min: int = 240) -> dict:
     """Run ``study`` (or ``all``) under ``out``; writes ``out/studies/<study>.json`` and returns its rows.
-    ``limit``: only the first ``limit`` rows (a deliberate stop, to resume later)."""
+
+    ``seeds``: the training seeds every row runs at (None: each row's own). ``limit``: only the first ``limit``
+    (row, seed) runs (a deliberate stop, to resume later). ``use_shipped``: a run whose config hash is among the
+    shipped rows is taken from there, not rerun. ``executor``: ``local`` runs the rows here one after another (each
+    stage with ``jobs`` workers); ``submitit-local`` and ``slurm`` submit them as jobs (``partition``: the Slurm
+    partition), the datasets first, so that no two jobs build the same one; the numbers are the same either way."""
     preset = preset_name(preset)
     out = Path(out)
+    if executor not in EXECUTORS:
+        raise ConfigError(f"--executor: {executor!r}; expected one of {EXECUTORS}")
+    if executor == "slurm" and not partition:
+        raise ConfigError("--partition: the Slurm partition is needed with --executor slurm")
     if study == "all":
-        return {s: run(s, out, preset=preset, seed=seed, jobs=jobs) for s in STUDIES}
+        return {s: run(s, out, preset=preset, seed=seed, jobs=jobs, seeds=seeds, executor=executor,
+                       partition=partition, use_shipped=use_shipped, timeout_min=timeout_min) for s in STUDIES}
     t0 = time.perf_counter()
-    todo = rows(study)[:limit]
-    results = [run_row(row, preset, seed, out, jobs) for row in todo]
+    todo = plan(study, seeds)[:limit]
+    hashes = [row_hash(r, preset, seed) for r in todo]
+    shipped = {r["config_hash"]: r for r in shipped_rows()} if use_shipped else {}
+    runs = {h: r for h, r in zip(hashes, todo, strict=True) if h not in shipped}  # one run per distinct config
+    if executor != "local":  # every distinct dataset first, each by one job
+        need = {(x.sources, x.data_scale): x for x in runs.values()}
+        _map(datasets, [(r, preset, seed, out, jobs) for r in need.values()], executor, out / "studies" / "jobs",
+             partition, timeout_min)
+    done = _map(run_row, [(r, preset, seed, out, jobs) for r in runs.values()], executor, out / "studies" / "jobs",
+                partition, timeout_min)
+    made = {h: {**res, "config_hash": h, "study": study, "preset": preset, "seed": seed, "source": "run",
+                **provenance()} for h, res in zip(runs, done, strict=True)}
+    results = [{**(made[h] if h in made else {**shipped[h], "source": "shipped"}), "row": r.name}
+               for h, r in zip(hashes, todo, strict=True)]
     if study == "correlation":  # rows that resolve to the same model (e.g. "model medium" = baseline) count once
         seen: set[str] = set()
         results = [r for r in results if not (r["checkpoint"] in seen or seen.add(r["checkpoint"]))]
-    summary = {"study": study, "preset": preset, "seed": seed, "rows": results,
-               "complete": len(todo) == len(rows(study)), "wall_s": round(time.perf_counter() - t0, 2)}
+    summary = {"study": study, "preset": preset, "seed": seed, "rows": results, "by_row": by_row(results),
+               "complete": len(todo) == len(plan(study, seeds)), "wall_s": round(time.perf_counter() - t0, 2)}
     if study == "correlation":
         summary["correlation"] = correlation(results, seed=seed)
     atomic_write_text(out / "studies" / f"{study}.json", json.dumps(summary, indent=1, default=str) + "\n")
     return summary
 
 
+def by_row(results: list[dict]) -> list[dict]:
+    """One entry per row name over its training seeds: the seeds, the protocol tracking error's mean, min and max,
+    the falls at each seed and the held-out prediction error's mean (the spread is what a difference is read
+    against)."""
+    groups: dict[str, list[dict]] = {}
+    for r in results:
+        groups.setdefault(r["row"], []).append(r)
+    out = []
+    for name, rs in groups.items():
+        err = [r["protocol_tracking_error_mean"] for r in rs if r.get("protocol_tracking_error_mean") is not None]
+        pred = [r["val_prediction_error"] for r in rs if r.get("val_prediction_error") is not None]
+        out.append({"row": name, "training_seeds": [r["training_seed"] for r in rs],
+                    "protocol_tracking_error_mean": float(np.mean(err)) if err else None,
+                    "protocol_tracking_error_min": min(err) if err else None,
+                    "protocol_tracking_error_max": max(err) if err else None,
+                    "protocol_falls": [r.get("protocol_falls") for r in rs],
+                    "protocol_episodes": rs[0].get("protocol_episodes"),
+                    "val_prediction_error": float(np.mean(pred)) if pred else None})
+    return out
+
+
 def table(summary: dict):
-    """A study's rows as a ``pandas.DataFrame`` (protocol error, CI, falls, prediction error)."""
+    """A study's rows as a ``pandas.DataFrame``: one line per row name, its protocol tracking error (the mean over
+    its training seeds, with their min and max), the falls at each seed and the prediction error."""
     import pandas as pd
 
-    cols = ["row", "protocol_tracking_error_mean", "protocol_tracking_error_ci95", "protocol_falls",
-            "protocol_episodes", "val_prediction_error", "n_params"]
-    extra = [c for c in ("command_tracking_error_mean", "command_falls") if any(c in r for r in summary["rows"])]
-    df = pd.DataFrame(summary["rows"])[cols + extra].set_index("row")
+    df = pd.DataFrame(by_row(summary["rows"])).set_index("row")
+    df = df[["training_seeds", "protocol_tracking_error_mean", "protocol_tracking_error_min",
+             "protocol_tracking_error_max", "protocol_falls", "protocol_episodes", "val_prediction_error"]]
+    for col in ("command_tracking_error_mean", "command_falls"):
+        if any(col in r for r in summary["rows"]):
+            df[col] = [np.mean([r[col] for r in summary["rows"] if r["row"] == name]) for name in df.index]
     if summary["study"] == "ablations":
         df["paper: tracking / prediction"] = [PAPER_ABLATIONS.get(name, "") for name in df.index]
     return df
@@ -218,13 +382,39 @@ def table(summary: dict):
 def add_cli_arguments(parser) -> None:
     parser.add_argument("name", choices=(*STUDIES, "all"), help="which study")
     parser.add_argument("--jobs", type=int, default=1, help="parallel processes for data and evaluation")
+    parser.add_argument("--seeds", default=None, metavar="S,S,…",
+                        help="training seeds every row runs at, e.g. 0,1,2 (default: each row's own)")
+    parser.add_argument("--executor", default="local", help=f"one of {', '.join(EXECUTORS)} (default local: here)")
+    parser.add_argument("--partition", default=None, help="the Slurm partition (with --executor slurm)")
+    parser.add_argument("--ship", action="store_true",
+                        help="write the finished rows into the package's shipped results (ntp_lite/results)")
+    parser.add_argument("--rerun", action="store_true", help="rerun rows that are among the shipped results")
+
+
+def parse_seeds(text: str | None) -> tuple[int, ...] | None:
+    """``--seeds``: comma-separated non-negative ints, or None."""
+    if text is None:
+        return None
+    try:
+        seeds = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        seeds = ()
+    if not seeds or min(seeds) < 0:
+        raise ConfigError(f"--seeds: {text!r}; expected comma-separated training seeds >= 0, e.g. 0,1,2")
+    return seeds
 
 
 def run_cli(args) -> dict:
-    res = run(args.name, args.out, preset=args.preset, seed=args.seed, jobs=args.jobs)
+    res = run(args.name, args.out, preset=args.preset, seed=args.seed, jobs=args.jobs, seeds=parse_seeds(args.seeds),
+              executor=args.executor, partition=args.partition, use_shipped=not args.rerun)
     studies = res if args.name == "all" else {args.name: res}
-    return {name: {"rows": [{k: r[k] for k in ("row", "protocol_tracking_error_mean", "protocol_falls",
-                                               "val_prediction_error")} for r in s["rows"]],
+    if args.ship:
+        for s in studies.values():
+            ship_rows(s)
+    return {name: {"rows": [{k: r.get(k) for k in ("row", "training_seed", "protocol_tracking_error_mean",
+                                                   "protocol_falls", "val_prediction_error", "source")}
+                            for r in s["rows"]],
                    **({"correlation": s["correlation"]} if "correlation" in s else {}),
-                   "wall_s": s["wall_s"], "results": str(Path(args.out) / "studies" / f"{name}.json")}
+                   "wall_s": s["wall_s"], "results": str(Path(args.out) / "studies" / f"{name}.json"),
+                   **({"shipped": str(SHIPPED_ROWS)} if args.ship else {})}
             for name, s in studies.items()}

@@ -60,3 +60,50 @@ def test_study_cli(tmp_path, capsys):
     assert all(np.isfinite(r["protocol_tracking_error_mean"]) for r in rows)
     with pytest.raises(SystemExit):
         cli.main(["study", "everything", "--out", str(tmp_path)])
+
+
+def test_plan_runs_every_row_at_every_seed_once():
+    ablations = studies.plan("ablations", (0, 1, 2))
+    assert len(ablations) == 3 * len(studies.rows("ablations"))
+    assert [r.seed for r in ablations[:3]] == [0, 1, 2] and len({(r.name, r.seed) for r in ablations}) == 15
+    assert [r.seed for r in studies.plan("seeds")] == [0, 1, 2]  # None: each row at its own seed
+    a, b = studies.plan("ablations", (0, 1))[:2]
+    assert studies.row_hash(a, "tiny", 0) != studies.row_hash(b, "tiny", 0)  # the training seed is in the hash
+    assert studies.row_hash(a, "tiny", 0) != studies.row_hash(a, "tiny", 1)  # and the data seed
+    assert studies.row_hash(a, "tiny", 0) == studies.row_hash(studies.plan("scaling", (0,))[2], "tiny", 0)  # ×1
+
+
+def test_study_rows_run_the_same_by_submitit_and_resume_from_shipped_rows(tmp_path, monkeypatch):
+    monkeypatch.setenv("NTP_LITE_TINY", "1")
+    monkeypatch.setattr(studies, "SHIPPED_ROWS", tmp_path / "shipped.jsonl")
+    here = studies.run("seeds", tmp_path / "here", limit=2)
+    jobs = studies.run("seeds", tmp_path / "jobs", limit=2, executor="submitit-local", use_shipped=False)
+    keys = ("row", "training_seed", "protocol_tracking_error_mean", "protocol_falls", "val_prediction_error")
+    assert [[r[k] for k in keys] for r in here["rows"]] == [[r[k] for k in keys] for r in jobs["rows"]]
+    assert all(r["trained"] for r in jobs["rows"]) and list((tmp_path / "jobs" / "studies" / "jobs").iterdir())
+    studies.ship_rows(here)
+    shipped = studies.shipped_rows()
+    assert len(shipped) == 2 and all(r["config_hash"] and "machine" in r and "commit" in r for r in shipped)
+    again = studies.run("seeds", tmp_path / "elsewhere", limit=2)  # a fresh folder: the shipped rows stand
+    assert [r["source"] for r in again["rows"]] == ["shipped", "shipped"]
+    assert [r["protocol_tracking_error_mean"] for r in again["rows"]] == [
+        r["protocol_tracking_error_mean"] for r in here["rows"]]
+    assert not (tmp_path / "elsewhere" / "train").exists()  # nothing was trained
+    assert studies.stale_rows() == []
+    lines = (tmp_path / "shipped.jsonl").read_text().splitlines()
+    (tmp_path / "shipped.jsonl").write_text("\n".join([lines[0].replace('"seed": 0', '"seed": 5'), lines[1]]) + "\n")
+    assert [r["row"] for r in studies.stale_rows()] == ["baseline, seed 0"]  # its hash is no longer the code's
+
+
+def test_every_shipped_study_row_is_one_the_code_still_produces():
+    stale = studies.stale_rows()
+    assert not stale, [(r["study"], r["row"], r["config_hash"], r["current_hash"]) for r in stale]
+
+
+def test_study_cli_rejects_bad_seeds_and_executors(tmp_path, capsys):
+    for argv, flag in ((["--seeds", "0,x"], "--seeds"), (["--seeds", "-1"], "--seeds"),
+                       (["--executor", "ray"], "--executor"), (["--executor", "slurm"], "--partition")):
+        assert cli.console(["study", "seeds", "--preset", "tiny", "--out", str(tmp_path), *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and flag in err[0], err
+    assert not any(tmp_path.iterdir())
