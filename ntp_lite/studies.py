@@ -7,6 +7,13 @@ and every one of them caches its output by config hash (datasets and finished tr
 already in its folder is returned as it is). So a study killed mid-way resumes where it stopped, a rerun costs only
 the cache look-ups, and two studies that share a row (every study's ``baseline``) train it once.
 
+A row's difference means something only against the spread between training seeds, so ``seeds`` (``--seeds 0,1,2``)
+runs every row at each of them (:func:`plan`). Finished rows can ship with the kit (``--ship``:
+``ntp_lite/results/study_rows.jsonl``, each with its config hash, commit, machine and wall time); a study takes a
+shipped row instead of training it again, so a study longer than one sitting finishes across several, and
+:func:`stale_rows` lists the shipped rows the current code would no longer produce. Rows run here one after another
+(``--executor local``) or as jobs of submitit's local or Slurm executor (``--executor slurm --partition P``).
+
 Rows, as in the paper (§Experiments):
 
 * ``ablations``: concatenated vs separate tokens; aligned vs non-aligned prediction; joint vs staged training;
