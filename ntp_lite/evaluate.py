@@ -161,6 +161,10 @@ class CommandFeedback(Validated):
     # lags is then the loop's to catch up): the students' falls are fast turning starts, where the teacher's data is
     # thinnest; 0 = off
     turn_in_s: float = param(1.0, ge=0, unit="s")
+    # the same for the commanded forward speed (opt-in; 0 = off): its lag is a position error along the path, which
+    # the loop's forward correction can catch up inside the envelope, where a heading lag at the envelope's yaw cap
+    # cannot be
+    speed_in_s: float = param(0.0, ge=0, unit="s")
     start_s: float = param(1.0, ge=0, unit="s")  # no correction before this time into the episode
     ramp_s: float = param(2.0, ge=0, unit="s")  # then the correction's share grows linearly to 1 over this time
     envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed
@@ -207,6 +211,8 @@ class FeedbackPolicy:
         obs = np.array(obs, np.float32, copy=True)
         seen = obs[:, OBS_FIELDS["command"]].astype(float)
         seen[:, 2] *= _ramp(t, 0.0, f.turn_in_s)
+        if f.speed_in_s > 0:
+            seen[:, 0] *= _ramp(t, 0.0, f.speed_in_s)
         lo, hi = np.tile(f.envelope.lo, (len(envs), 1)), np.tile(f.envelope.hi, (len(envs), 1))
         fast = np.abs(seen[:, 0] + corr[:, 0]) > f.envelope.fast_speed  # the yaw cap at speed
         lo[fast, 2] = np.maximum(lo[fast, 2], -f.envelope.yaw_limit_fast)

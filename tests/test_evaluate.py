@@ -336,5 +336,10 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
     turn_in = dataclasses.replace(now, gain_yaw=0.0, turn_in_s=0.4)
     seen = standing([(0.5, 0.0, 0.3)], turn_in)[3][:, 0, 2]
     assert seen == pytest.approx(0.3 * np.minimum(np.arange(60) * dt / 0.4, 1.0), abs=1e-5)
+    # easing the speed in: the same ramp on the forward command (the forward loop off here), the yaw rate left alone
+    speed_in = dataclasses.replace(now, gain_xy=0.0, gain_yaw=0.0, speed_in_s=0.4)
+    seen = standing([(0.5, 0.0, 0.3)], speed_in)[3][:, 0]
+    assert seen[:, 0] == pytest.approx(0.5 * np.minimum(np.arange(60) * dt / 0.4, 1.0), abs=1e-5)
+    assert seen[:, 2] == pytest.approx(0.3, abs=1e-6)
     with pytest.raises(ConfigError, match="CommandFeedback.gain_xy"):
         CommandFeedback(gain_xy=-1.0)
