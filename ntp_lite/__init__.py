@@ -28,6 +28,7 @@ _EXPORTS: dict[str, str] = {
     "run_episode": "ntp_lite.rollouts",
     "EvalConfig": "ntp_lite.evaluate",
     "TeacherPolicy": "ntp_lite.evaluate",
+    "Policy": "ntp_lite.evaluate",
 }
 _EXPORTS.update({name: "ntp_lite.dataset" for name in (
     "OBS_DIM", "ACTION_DIM", "FPS", "OBS_FIELDS", "OBS_NAMES", "ACTION_NAMES", "JOINT_NAMES", "TASKS", "Episode",

@@ -89,46 +89,49 @@ class EvalConfig(Presets):
                    payloads=(10.0,), leg_scales=(1.1,), unseen_commands=((-0.5, 0.0, 0.0),))
 
 
-class BatchPolicy(Protocol):
-    def reset(self, envs: list[DigitEnv]) -> None: ...
+class Policy(Protocol):
+    """The one policy interface of the kit: ``reset(n)`` starts ``n`` episodes, ``act(obs)`` maps their (n, 49)
+    observations to (n, 20) joint targets, ``keep(mask)`` goes on with the episodes where ``mask`` is true (the
+    others ended), in order. :class:`ntp_lite.policy.StudentPolicy` is one as it is. A policy that reads the simulator
+    state it is privileged to (the teacher, the command-feedback loop) also has ``bind(envs)``, which the runner
+    calls before ``reset`` (:func:`bind`), and keeps the same rows of those envs."""
 
-    def act(self, envs: list[DigitEnv], obs: np.ndarray) -> np.ndarray: ...
+    def reset(self, n: int) -> None: ...
 
-    def keep(self, mask: np.ndarray) -> None: ...  # act for the envs where mask is true from now on, in order
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+    def keep(self, mask: np.ndarray) -> None: ...
+
+
+def bind(policy: Policy, envs: list[DigitEnv]) -> None:
+    """Give a privileged policy the envs it acts in (a policy without ``bind`` sees observations only)."""
+    if hasattr(policy, "bind"):
+        policy.bind(envs)
 
 
 class TeacherPolicy:
-    """The teacher as a batch policy (one controller per env; privileged state from each env)."""
+    """The teacher behind the policy interface: one controller per env, its privileged state read from that env."""
 
     def __init__(self, config: TeacherConfig | None = None):
         self.config = config or TeacherConfig.default()
+        self.envs: list[DigitEnv] = []
 
-    def reset(self, envs):
-        self.teachers = [Teacher(e.model, self.config, e.config.control_dt) for e in envs]
-        for t, e in zip(self.teachers, envs, strict=True):
+    def bind(self, envs):
+        self.envs = list(envs)
+
+    def reset(self, n):
+        if n != len(self.envs):
+            raise ValueError(f"TeacherPolicy.reset: {n} episodes but {len(self.envs)} bound envs (bind(envs) first)")
+        self.teachers = [Teacher(e.model, self.config, e.config.control_dt) for e in self.envs]
+        for t, e in zip(self.teachers, self.envs, strict=True):
             t.reset(e.data)
 
-    def act(self, envs, obs):
-        return np.stack([t.act(e.data, e.command)[0] for t, e in zip(self.teachers, envs, strict=True)])
+    def act(self, obs):
+        return np.stack([t.act(e.data, e.command)[0] for t, e in zip(self.teachers, self.envs, strict=True)])
 
     def keep(self, mask):
         self.teachers = [t for t, k in zip(self.teachers, mask, strict=True) if k]
-
-
-class StudentBatchPolicy:
-    """Adapter for ``ntp_lite.policy.StudentPolicy`` (observation in, 20 targets out, batched)."""
-
-    def __init__(self, student):
-        self.student = student
-
-    def reset(self, envs):
-        self.student.reset(len(envs))
-
-    def act(self, envs, obs):
-        return self.student.act(np.asarray(obs, np.float32))
-
-    def keep(self, mask):
-        self.student.keep(mask)
+        self.envs = [e for e, k in zip(self.envs, mask, strict=True) if k]
 
 
 @dataclass(frozen=True)
@@ -176,21 +179,30 @@ def _ramp(t: np.ndarray, start: float, length: float) -> np.ndarray:
 
 
 class FeedbackPolicy:
-    """A batch policy whose observations' command field :class:`CommandFeedback` corrects before ``inner`` acts."""
+    """A policy whose observations' command field :class:`CommandFeedback` corrects before ``inner`` acts; it reads
+    the robots' base pose, so it is bound to the envs (:func:`bind`)."""
 
-    def __init__(self, inner: BatchPolicy, config: CommandFeedback | None = None):
+    def __init__(self, inner: Policy, config: CommandFeedback | None = None):
         self.inner, self.config = inner, config or CommandFeedback()
         c = self.config
         self._gain = np.array([c.gain_xy, c.gain_xy, c.gain_yaw])
         self._limit = np.array([c.limit_xy, c.limit_xy, c.limit_yaw])
 
-    def reset(self, envs):
-        self.inner.reset(envs)
+    def bind(self, envs):
+        self.envs = list(envs)
+        bind(self.inner, envs)
+
+    def reset(self, n):
+        envs = self.envs
+        if n != len(envs):
+            raise ValueError(f"FeedbackPolicy.reset: {n} episodes but {len(envs)} bound envs (bind(envs) first)")
+        self.inner.reset(n)
         self.ticks = np.zeros(len(envs))
         self.x_ref = np.stack([e.data.qpos[0:2] for e in envs]).astype(float)
         self.psi_ref = np.array([float(yaw_of(e.data.qpos[3:7])) for e in envs])
 
-    def act(self, envs, obs):
+    def act(self, obs):
+        envs = self.envs
         cmd = np.stack([e.command for e in envs])
         xy = np.stack([e.data.qpos[0:2] for e in envs])
         psi = np.array([float(yaw_of(e.data.qpos[3:7])) for e in envs])
@@ -219,10 +231,11 @@ class FeedbackPolicy:
         hi[fast, 2] = np.minimum(hi[fast, 2], f.envelope.yaw_limit_fast)
         corr = np.clip(corr, np.minimum(lo - seen, 0), np.maximum(hi - seen, 0))
         obs[:, OBS_FIELDS["command"]] = (seen + corr).astype(np.float32)
-        return self.inner.act(envs, obs)
+        return self.inner.act(obs)
 
     def keep(self, mask):
         self.inner.keep(mask)
+        self.envs = [e for e, k in zip(self.envs, mask, strict=True) if k]
         self.ticks, self.x_ref, self.psi_ref = self.ticks[mask], self.x_ref[mask], self.psi_ref[mask]
 
 
@@ -453,7 +466,7 @@ def _live_rows(live: np.ndarray) -> np.ndarray:
     return keep
 
 
-def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, start_jitter: float = 0.0) -> dict:
+def run_batch(policy: Policy, cases: pd.DataFrame, env_cfg: EnvConfig, start_jitter: float = 0.0) -> dict:
     """Roll out one batch of cases of one group (same friction, payload, legs) in lockstep under ``policy``.
 
     An episode that ends (a fall) leaves the policy's batch (``policy.keep``), so a student computes only for the
@@ -470,7 +483,8 @@ def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, star
             off = start_jitter * np.random.default_rng(int(c["jitter_seed"])).standard_normal(ACTION_DIM)
         obs.append(e.reset(options={"command": (c["vx"], c["vy"], c["yaw_rate"]), "joint_offset": off})[0])
     obs = np.stack(obs)
-    policy.reset(envs)
+    bind(policy, envs)
+    policy.reset(len(envs))
     T, B = env_cfg.max_steps, len(envs)
     xy, yaw = np.zeros((B, T, 2)), np.zeros((B, T))
     qj, dqj = np.zeros((B, T, ACTION_DIM)), np.zeros((B, T, ACTION_DIM))
@@ -486,7 +500,7 @@ def run_batch(policy: BatchPolicy, cases: pd.DataFrame, env_cfg: EnvConfig, star
     for k in range(T):
         if not alive.any():
             break
-        actions = policy.act([envs[b] for b in rows], obs[rows])
+        actions = policy.act(obs[rows])
         stepped = np.flatnonzero(alive)
         for a, b in zip(actions, rows, strict=True):
             if alive[b]:
@@ -530,7 +544,7 @@ def run_cases(policy_factory, cases: pd.DataFrame, cfg: EvalConfig | None = None
     batches per process (245 episodes on 2 processes: 8 batches of 30–31, not 7 of 35, the last of which would
     leave a process idle). The batch size does not change the episodes: a student's 245 protocol episodes came out
     bit for bit the same in 8 batches as in 7.
-    ``policy_factory()`` returns a fresh :class:`BatchPolicy` per batch (picklable when ``jobs > 1``).
+    ``policy_factory()`` returns a fresh :class:`Policy` per batch (picklable when ``jobs > 1``).
     """
     cfg = cfg or EvalConfig.default()
     env_cfg = dataclasses.replace(env_cfg or EnvConfig.default(), episode_seconds=cfg.seconds)
@@ -585,13 +599,14 @@ def clip(policy_factory, command, *, seconds: float = 6.0, push: tuple[float, fl
     env = DigitEnv(env_cfg)
     policy = policy_factory()
     obs, _ = env.reset(options={"command": tuple(command)})
-    policy.reset([env])
+    bind(policy, [env])
+    policy.reset(1)
     x0, yaw0 = env.data.qpos[:2].copy(), float(yaw_of(env.data.qpos[3:7]))
     frames, xy, fell, fall_time = [], [], False, None
     for k in range(env_cfg.max_steps):
         if push is not None and k == int(round(push[2] / env_cfg.control_dt)):
             env.push(push[:2], 0.1)
-        obs, _, term, _, info = env.step(policy.act([env], obs[None])[0])
+        obs, _, term, _, info = env.step(policy.act(obs[None])[0])
         xy.append(env.data.qpos[:2].copy())
         if k % every == 0:
             frames.append(env.render())
@@ -621,7 +636,7 @@ class StudentFactory:
     def __call__(self):
         from ntp_lite.policy import StudentPolicy
 
-        policy = StudentBatchPolicy(StudentPolicy.from_checkpoint(self.checkpoint, symmetric=self.symmetric))
+        policy = StudentPolicy.from_checkpoint(self.checkpoint, symmetric=self.symmetric)
         return policy if self.feedback is None else FeedbackPolicy(policy, self.feedback)
 
 

@@ -191,9 +191,10 @@ def test_a_batch_drops_its_ended_episodes_from_the_policy_and_keeps_every_record
             super().__init__()
             self.sizes = []
 
-        def act(self, envs, obs):
-            self.sizes.append(len(envs))
-            return super().act(envs, obs)
+        def act(self, obs):
+            self.sizes.append(len(obs))
+            assert len(self.envs) == len(obs)  # the bound envs follow the rows the runner keeps
+            return super().act(obs)
 
     policy = Recording()
     together = run_batch(policy, _cases(rows), env_cfg)
@@ -276,13 +277,13 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
     from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
     from ntp_lite.sim import DigitEnv
 
-    class Seen:
-        def reset(self, envs):
+    class Seen:  # a policy of observations only
+        def reset(self, n):
             self.commands = []
 
-        def act(self, envs, obs):
+        def act(self, obs):
             self.commands.append(obs[:, OBS_FIELDS["command"]].copy())
-            return np.zeros((len(envs), ACTION_DIM), np.float32)
+            return np.zeros((len(obs), ACTION_DIM), np.float32)
 
         def keep(self, mask):
             pass
@@ -294,13 +295,14 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
         obs = np.stack([e.reset(options={"command": c, "command_settled": True})[0] for e, c in zip(envs, commands,
                                                                                                    strict=True)])
         policy = FeedbackPolicy(Seen(), feedback)
-        policy.reset(envs)
+        policy.bind(envs)
+        policy.reset(len(envs))
         q = envs[-1].data.qpos  # the last env stands turned by ``turn`` against its heading target
         yaw = float(yaw_of(q[3:7])) + turn
         q[3:7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
         q[0:2] += shift * np.array([-np.sin(yaw), np.cos(yaw)])
         for _ in range(60):
-            policy.act(envs, obs)
+            policy.act(obs)
         return policy, envs, obs, np.array(policy.inner.commands)  # (ticks, envs, 3)
 
     dt = EnvConfig.default().control_dt
@@ -314,7 +316,7 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
         assert seen[k, 1] == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
         assert seen[k, 2, 2] == pytest.approx(-min(2.0 * 0.05, 0.25), abs=1e-4) and abs(seen[k, 2, 0]) < 1e-5
     policy.keep(np.array([True, False, True]))
-    policy.act([envs[0], envs[2]], obs[[0, 2]])
+    policy.act(obs[[0, 2]])
     assert policy.inner.commands[-1][:, 0] == pytest.approx([0.65, 0.0], abs=1e-5)
     # ramped in: nothing before start_s, then a growing share of the same correction
     ramp = dataclasses.replace(now, start_s=0.4, ramp_s=0.4)
@@ -343,3 +345,24 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
     assert seen[:, 2] == pytest.approx(0.3, abs=1e-6)
     with pytest.raises(ConfigError, match="CommandFeedback.gain_xy"):
         CommandFeedback(gain_xy=-1.0)
+
+
+def test_the_teacher_behind_the_policy_interface_needs_its_envs():
+    from ntp_lite.evaluate import TeacherPolicy, bind
+    from ntp_lite.sim import DigitEnv
+    from ntp_lite.teacher import Teacher
+
+    envs = [DigitEnv(EnvConfig.tiny()) for _ in range(2)]
+    obs = np.stack([e.reset(options={"command": (0.3, 0.0, 0.0)})[0] for e in envs])
+    policy = TeacherPolicy()
+    with pytest.raises(ValueError, match="bind"):
+        policy.reset(2)
+    bind(policy, envs)
+    policy.reset(2)
+    direct = [Teacher(e.model) for e in envs]
+    for t, e in zip(direct, envs, strict=True):
+        t.reset(e.data)
+    np.testing.assert_array_equal(policy.act(obs), np.stack([t.act(e.data, e.command)[0]
+                                                              for t, e in zip(direct, envs, strict=True)]))
+    policy.keep(np.array([False, True]))
+    assert policy.envs == [envs[1]] and policy.act(obs[1:]).shape == (1, 20)
