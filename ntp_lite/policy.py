@@ -58,9 +58,10 @@ class StudentPolicy:
     action (the mirror stream its mirror image), so the mirror stream's context is exactly the mirror of the real
     one. What the two streams disagree on cancels: a bias that breaks the symmetry (a sideways drift, a yaw-rate
     offset on a straight command). Twice the model compute. An equivariant policy cannot choose which foot steps
-    first from a standing (symmetric) pose, and the mean of "left first" and "right first" falls (measured: 138 of
-    245 protocol episodes for a mirror-trained student), so for the first K steps of an episode, until its window
-    is full and the gait under way, it executes the model's own action and feeds the mirror stream its image.
+    first from a standing (symmetric) pose, and the mean of "left first" and "right first" falls (most protocol
+    episodes of a mirror-trained student: research log, "Mirror symmetry"), so for the first K steps of an episode,
+    until its window is full and the gait under way, it executes the model's own action and feeds the mirror stream
+    its image.
     """
 
     def __init__(self, model: NTPTransformer, normalizer: Normalizer, device="cpu", stride: int = 1,

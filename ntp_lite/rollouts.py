@@ -141,8 +141,8 @@ class RolloutConfig(Validated):
     # students fell 2–3 s after a start from rest when only half the data started there, and far less with all
     # from rest: research log, "A recipe at every seed"); see data_cards/teacher_rollouts.md.
     # The data's teacher adapts its step time from the first step (hurry_after_steps = 0): it survives more of the
-    # noise (σ 0.05: 32 / 60 falls against 40 / 60) and the episodes it falls in are dropped; the reference teacher
-    # of the evaluations keeps the 4-step delay, which never fell from rest (research log, "Starts from rest").
+    # noise, and the episodes it falls in are dropped; the reference teacher of the evaluations keeps the 4-step
+    # delay, which never fell from rest (research log, "Starts from rest").
     # Perturbed-pose starts and pushes are opt-in (perturbed_start_fraction, push_probability): adding a quarter of
     # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (row e7 of the research log's
     # "The student walks: the lever table")

@@ -16,9 +16,9 @@ the § numbers only label the steps. Per 50 Hz tick:
 6. feed-forward torques folded into the targets as q* = q_IK + τ/kp (incl. the opt-in ankle strategy: the stance
    toes move the centre of pressure while the foothold is clipped, ``ankle_gain``); counter-swinging arms.
 
-Steps 1 and 4's feedback terms are what let the teacher survive joint-level errors (noise on its targets): with
-both off it falls in 42 / 60 episodes at OU σ 0.03 rad and 60 / 60 at σ 0.05; with both on in 13 / 60 and
-40 / 60 (research log, "What we changed: swing-foot feedback and step-time adaptation").
+Steps 1 and 4's feedback terms are what let the teacher survive joint-level errors (noise on its targets): without
+them it falls in most noisy episodes (research log, "What we changed: swing-foot feedback and step-time
+adaptation", for the numbers).
 
 The teacher reads privileged simulator state (a teacher may); the student only ever sees the 49-d observation.
 ``act`` makes no random draws: given the model, the config and the state it is deterministic.
@@ -86,8 +86,7 @@ class TeacherConfig(Presets):
     slew_yaw: float = param(10.0, gt=0)  # [rad/s²]
     # task-space feedback on the swing foot: the IK target is the planned point plus swing_feedback × (last tick's
     # target − the foot's measured position), so servo lag and joint errors are corrected within the step
-    # (research log, "What we changed: swing-foot feedback and step-time adaptation": OU σ 0.03 rad, 42 / 60 falls
-    # without, 12 / 60 with 1.0)
+    # (research log, "What we changed: swing-foot feedback and step-time adaptation")
     swing_feedback: float = param(1.0, ge=0, le=3)
     # step-time adaptation: while the planned foothold is clipped (beyond max_step_x or step_y_range, or crossing)
     # the gait clock runs (1 + step_hurry) times faster, so the foot lands before the state drifts further
@@ -96,8 +95,8 @@ class TeacherConfig(Presets):
     hurry_after_steps: int = param(4, ge=0, integer=True)
     # ankle strategy (opt-in, 0 = off): while the planned foothold is clipped, the stance ankle moves the centre of
     # pressure towards where the foot should have gone, by ankle_gain × (wanted − clipped foothold) and at most
-    # ankle_cop_limit (sagittal, lateral; the sole is 0.235 × 0.08 m). Research log, "Ankle strategy": σ 0.05 falls
-    # 114 / 200 → 79 / 200 at gain 3 (data teacher); off in every preset (its data trained a worse student, row e13)
+    # ankle_cop_limit (sagittal, lateral; the sole is 0.235 × 0.08 m). Off in every preset: it widens the teacher's
+    # basin under noise, but its data trained a worse student (research log, "Ankle strategy")
     ankle_gain: float = param(0.0, ge=0, le=20)
     ankle_cop_limit: tuple[float, float] = param((0.06, 0.025), ge=0, le=0.1, length=2, unit="m")
 
