@@ -91,6 +91,11 @@ def param(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclas
     return dataclasses.field(default=default, default_factory=default_factory, metadata={"check": Check(**check)})
 
 
+def check_of(field: dataclasses.Field) -> Check | None:
+    """The :class:`Check` a config field was declared with (:func:`param`), or None."""
+    return field.metadata.get("check")
+
+
 class Validated:
     """Mixin for config dataclasses: ``__post_init__`` checks every field declared with :func:`param` (one message
     template: ``Class.field: expected …, got …``), then the class's ``_cross_checks()`` for constraints between
@@ -99,7 +104,7 @@ class Validated:
     def __post_init__(self) -> None:
         name = type(self).__name__
         for f in dataclasses.fields(self):
-            check = f.metadata.get("check")
+            check = check_of(f)
             if check is not None and not check.ok(v := getattr(self, f.name)):
                 raise ConfigError(f"{name}.{f.name}: expected {check.describe()}, got {v!r}")
         self._cross_checks()
@@ -156,6 +161,84 @@ def to_dict(cfg: Any) -> Any:
     if hasattr(cfg, "item") and callable(cfg.item):  # numpy scalars
         return cfg.item()
     return cfg
+
+
+def _jsonish(v: Any) -> Any:
+    """JSON lists as the tuples frozen configs hold (nested lists too)."""
+    return tuple(_jsonish(x) for x in v) if isinstance(v, list) else v
+
+
+def override(cfg: C, changes: dict[str, Any] | None, *, where: str = "", _path: str = "") -> C:
+    """``cfg`` with ``changes``: the kit's one way to say how a config differs from a preset.
+
+    Keys are field names or dotted paths into nested configs (``"teacher.hurry_after_steps"``, ``"model.context"``);
+    a nested config's value may also be a dict of its own changes (``{"envelope": {"hi": [0.7, 0.15, 0.5]}}``). JSON
+    lists become tuples, and an int given for a float field becomes a float, so a recipe written as JSON makes the same
+    config (and config hash) as one written in Python. An unknown field is a :class:`ConfigError` naming its path
+    (after ``where``, e.g. the flag it came from); values are checked by the config itself."""
+    if not changes:
+        return cfg
+    nested: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for key, value in changes.items():
+        head, _, rest = str(key).partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        elif isinstance(value, dict):
+            nested.setdefault(head, {}).update(value)
+        else:
+            flat[head] = value
+    names = {f.name for f in dataclasses.fields(cfg)}
+    path = _path or f"{type(cfg).__name__}."
+    for name in (*flat, *nested):
+        if name not in names:
+            raise ConfigError(f"{where}{path}{name}: no such field; expected one of {sorted(names)}")
+    out = {}
+    for name, value in flat.items():
+        current = getattr(cfg, name)
+        value = _jsonish(value)
+        if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        out[name] = value
+    for name, sub in nested.items():
+        current = getattr(cfg, name)
+        if not (dataclasses.is_dataclass(current) and not isinstance(current, type)):
+            raise ConfigError(f"{where}{path}{name}: not a nested config; give its value, not {sorted(sub)}")
+        out[name] = override(current, sub, where=where, _path=f"{path}{name}.")
+    try:
+        return dataclasses.replace(cfg, **out)
+    except ConfigError as e:
+        raise ConfigError(f"{where}{e}") from None
+
+
+def add_set_flag(parser) -> None:
+    """``--set PATH=VALUE`` (repeatable): any field of the stage's config, in the dialect of :func:`override`."""
+    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                        help="set any field of the stage's config, e.g. --set teacher.hurry_after_steps=0 (VALUE is "
+                             "JSON; repeatable; applied after the preset and the named flags)")
+
+
+def cli_config(cfg: C, args, flags: dict[str, str]) -> C:
+    """A stage's config from its command line: ``cfg`` (the preset's) with the named flags that were given
+    (``flags``: each flag's argparse dest -> the field path it sets), then every ``--set``."""
+    named = {path: getattr(args, dest) for dest, path in flags.items() if getattr(args, dest) not in (None, False)}
+    cfg = override(cfg, named)
+    return override(cfg, parse_set(getattr(args, "set", None)), where="--set ")
+
+
+def parse_set(items: list[str] | None, flag: str = "--set") -> dict[str, Any]:
+    """``PATH=VALUE`` items (the ``--set`` flag of every stage) as :func:`override` changes; VALUE is JSON
+    (``0.3``, ``[0, 0.01]``, ``true``, ``"concat"``) or else a plain string."""
+    changes: dict[str, Any] = {}
+    for item in items or ():
+        path, sep, text = item.partition("=")
+        if not sep or not path.strip():
+            raise ConfigError(f"{flag}: {item!r}; expected PATH=VALUE, e.g. {flag} teacher.hurry_after_steps=0")
+        try:
+            changes[path.strip()] = json.loads(text)
+        except json.JSONDecodeError:
+            changes[path.strip()] = text
+    return changes
 
 
 def config_hash(*cfgs: Any, length: int = 12) -> str:

@@ -40,7 +40,9 @@ from ntp_lite.config import (
     ConfigError,
     Presets,
     Validated,
+    add_set_flag,
     atomic_write_text,
+    cli_config,
     config_hash,
     for_preset,
     param,
@@ -672,6 +674,7 @@ def add_cli_arguments(parser) -> None:
                         help="student only, opt-in, not the paper's: correct the command it sees by its measured "
                              "error to the commanded path (CommandFeedback's gains and limits)")
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+    add_set_flag(parser)
 
 
 def _scenario_options(args, cfg: EvalConfig) -> dict:
@@ -762,12 +765,17 @@ def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, polic
     return metrics
 
 
+def config_from_args(args) -> EvalConfig:
+    """The preset's EvalConfig, ``--episodes`` (protocol episodes, or episodes per cell of another scenario), then
+    every ``--set``."""
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
+    flags = {"episodes": "episodes" if args.scenario == "protocol" else "repeats"}
+    return cli_config(for_preset(EvalConfig, args.preset), args, flags)
+
+
 def run_cli(args) -> dict:
-    cfg = for_preset(EvalConfig, args.preset)
-    if args.episodes is not None:
-        if args.episodes < 1:
-            raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
-        cfg = dataclasses.replace(cfg, **{"episodes" if args.scenario == "protocol" else "repeats": args.episodes})
+    cfg = config_from_args(args)
     options = _scenario_options(args, cfg)
     return run(cfg, args.out, seed=args.seed, jobs=args.jobs, policy=args.policy, scenario=args.scenario,
                symmetric=args.symmetric, feedback=CommandFeedback() if args.command_feedback else None, **options)

@@ -13,7 +13,6 @@ anchor, and every hinge has ``ref = q_nom``, so ``qpos0`` is the nominal pose in
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -382,8 +381,11 @@ def summary(model: mujoco.MjModel) -> dict:
 
 # ---------------------------------------------------------------------------------------------------------------
 def add_cli_arguments(parser) -> None:
+    from ntp_lite.config import add_set_flag
+
     parser.add_argument("--variant", default="default", help="model variant (default: default)")
     parser.add_argument("--leg-scale", type=float, default=1.0, help="leg segment scale (default 1.0)")
+    add_set_flag(parser)
 
 
 def run(cfg: RobotConfig, out: str | Path, *, seed: int = 0, jobs: int = 1) -> dict:
@@ -397,9 +399,18 @@ def run(cfg: RobotConfig, out: str | Path, *, seed: int = 0, jobs: int = 1) -> d
     return {**summary(build_model(cfg)), "xml": str(xml)}
 
 
+#: the named flags that set a field of RobotConfig (argparse dest -> field path)
+CONFIG_FLAGS = {"variant": "variant", "leg_scale": "leg_scale"}
+
+
+def config_from_args(args) -> RobotConfig:
+    from ntp_lite.config import cli_config
+
+    return cli_config(RobotConfig.default(), args, CONFIG_FLAGS)
+
+
 def run_cli(args) -> dict:
-    return run(dataclasses.replace(RobotConfig.default(), variant=args.variant, leg_scale=args.leg_scale), args.out,
-               seed=args.seed)
+    return run(config_from_args(args), args.out, seed=args.seed)
 
 
 # ----------------------------------------------------------------------------------------------------------

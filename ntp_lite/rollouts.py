@@ -24,7 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, Validated, config_hash, for_preset, param, stage_dir, to_dict
+from ntp_lite.config import (
+    ConfigError,
+    Validated,
+    add_set_flag,
+    config_hash,
+    for_preset,
+    override,
+    param,
+    parse_set,
+    stage_dir,
+    to_dict,
+)
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.robot import RobotConfig
@@ -437,28 +448,34 @@ def add_cli_arguments(parser) -> None:
                              "(default: the preset's per-episode mix)")
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
     parser.add_argument("--shard", default=None, help="run only shards k with k %% n == i, as i/n")
+    add_set_flag(parser)
 
 
-def run_cli(args) -> dict:
+#: the named flags that set a field of RolloutConfig (argparse dest -> field path)
+CONFIG_FLAGS = {"episodes": "episodes", "push_probability": "push_probability", "seconds": "env.episode_seconds"}
+
+
+def config_from_args(args) -> RolloutConfig:
+    """The stage's config from its flags: the source's preset, the named flags, ``--command`` / ``--action-noise`` /
+    ``--warmup`` (which set one value for every episode), then every ``--set``."""
     cfg = RolloutConfig.for_source(args.source, args.preset)
+    named = {path: getattr(args, dest) for dest, path in CONFIG_FLAGS.items() if getattr(args, dest) is not None}
     over = {}
-    if args.episodes is not None:
-        over["episodes"] = args.episodes
     if args.command is not None:
         over["fixed_command"] = _parse_command(args.command)
-    if args.push_probability is not None:
-        over["push_probability"] = args.push_probability
-    if args.seconds is not None:
-        over["env"] = dataclasses.replace(cfg.env, episode_seconds=args.seconds)
     if args.action_noise is not None:
         if not (np.isfinite(args.action_noise) and args.action_noise >= 0):
             raise ConfigError(f"--action-noise: {args.action_noise!r}; expected a finite σ >= 0 [rad]")
         over["action_noise_levels"] = (float(args.action_noise),)
     if args.warmup is not None:
-        seconds = over.get("env", cfg.env).episode_seconds
+        seconds = named.get("env.episode_seconds", cfg.env.episode_seconds)
         if not (np.isfinite(args.warmup) and 0 <= args.warmup < seconds):
             raise ConfigError(f"--warmup: {args.warmup!r}; expected [0, {seconds}) s (0 = start walking at t = 0)")
         over["warmup"], over["warmup_levels"] = float(args.warmup), ()
-    cfg = dataclasses.replace(cfg, **over)
+    return override(override(cfg, {**named, **over}), parse_set(args.set), where="--set ")
+
+
+def run_cli(args) -> dict:
+    cfg = config_from_args(args)
     shard = _parse_shard(args.shard) if args.shard else None
     return run(cfg, args.out, seed=args.seed, jobs=args.jobs, shard=shard)

@@ -32,7 +32,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ntp_lite.checkpoint import KEPT_NAME
-from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, param, stage_dir, write_config_json
+from ntp_lite.config import (
+    ConfigError,
+    Presets,
+    add_set_flag,
+    atomic_write_text,
+    cli_config,
+    for_preset,
+    param,
+    stage_dir,
+    write_config_json,
+)
 from ntp_lite.evaluate import EvalConfig
 
 VALIDATION_SEED = 1_000_000  # validation commands: the protocol's distribution, seed VALIDATION_SEED + run seed
@@ -127,15 +137,21 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--episodes", type=int, default=None,
                         help="validation episodes per candidate (default: the preset's, 100)")
     parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+    add_set_flag(parser)
+
+
+#: the named flags that set a field of SelectConfig (argparse dest -> field path)
+CONFIG_FLAGS = {"episodes": "episodes"}
+
+
+def config_from_args(args) -> SelectConfig:
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
+    return cli_config(for_preset(SelectConfig, args.preset), args, CONFIG_FLAGS)
 
 
 def run_cli(args) -> dict:
-    cfg = for_preset(SelectConfig, args.preset)
-    if args.episodes is not None:
-        if args.episodes < 1:
-            raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
-        cfg = dataclasses.replace(cfg, episodes=args.episodes)
-    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, checkpoints=args.checkpoints)
+    return run(config_from_args(args), args.out, seed=args.seed, jobs=args.jobs, checkpoints=args.checkpoints)
 
 
 __all__ = ["SelectConfig", "VALIDATION_SEED", "candidates", "select", "run"]

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, atomic_write_text, config_hash, for_preset, preset_name
+from ntp_lite.config import ConfigError, atomic_write_text, config_hash, for_preset, override, preset_name
 from ntp_lite.motion import SOURCES as MOTION_SOURCES
 
 DATA_SOURCES = ("teacher", "model_based", "synthetic", "deepmimic", "video")  # complete first, then obs-only
@@ -152,7 +152,7 @@ def train_config(row: Row, preset: str):
             mcfg = mcfg.replace(d_model=TINY_WIDTHS[size])
         else:
             mcfg = type(mcfg).sized(size, context=mcfg.context)
-    return cfg.replace(model=mcfg.replace(**model), **row.train)
+    return override(cfg.replace(model=mcfg), {"model": model, **row.train})
 
 
 def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:

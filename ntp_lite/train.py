@@ -38,11 +38,14 @@ from ntp_lite.config import (
     ConfigError,
     NtpLiteError,
     Presets,
+    add_set_flag,
     atomic_write_bytes,
     atomic_write_text,
+    cli_config,
     config_hash,
     for_preset,
     param,
+    parse_set,
     stage_dir,
     to_dict,
     write_config_json,
@@ -574,33 +577,31 @@ def add_cli_arguments(parser) -> None:
                         help="also train on each episode's left-right mirror image (opt-in, not the paper's)")
     parser.add_argument("--action-input-noise", type=float, default=None, metavar="STD",
                         help="Gaussian noise (normalised units) on the previous-action inputs while training")
+    add_set_flag(parser)
     parser.add_argument("--keep-checkpoints", type=int, default=None, metavar="N",
                         help="also keep the weights of the last N checkpoints (every ckpt_interval steps) for "
                              "`ntp_lite select` (closed-loop checkpoint selection)")
 
 
+#: the named flags that set a field of TrainConfig (argparse dest -> field path); ``--size`` and ``--set`` are apart
+CONFIG_FLAGS = {"steps": "steps", "batch_size": "batch_size", "lr": "lr", "device": "device",
+                "context": "model.context", "layout": "model.token_layout", "alignment": "model.alignment",
+                "loss": "model.loss", "staged": "staged", "mirror_augment": "mirror_augment",
+                "action_input_noise": "action_input_noise", "keep_checkpoints": "keep_checkpoints"}
+
+
 def config_from_args(args) -> TrainConfig:
     cfg = for_preset(TrainConfig, args.preset)
-    mcfg = cfg.model
     if args.size is not None:
-        mcfg = ModelConfig.sized(args.size, context=mcfg.context, token_layout=mcfg.token_layout,
-                                 alignment=mcfg.alignment, loss=mcfg.loss, dropout=mcfg.dropout)
-    model_changes = {k: v for k, v in (("context", args.context), ("token_layout", args.layout),
-                                       ("alignment", args.alignment), ("loss", args.loss)) if v is not None}
-    mcfg = mcfg.replace(**model_changes)
-    changes = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
-                                 ("device", args.device), ("action_input_noise", args.action_input_noise),
-                                 ("keep_checkpoints", args.keep_checkpoints))
-               if v is not None}
-    if args.staged:
-        changes["staged"] = True
-    if args.mirror_augment:
-        changes["mirror_augment"] = True
-    if "steps" in changes:  # keep evaluation and checkpoints inside a shortened run
-        n = changes["steps"]
-        changes.update(eval_interval=min(cfg.eval_interval, n), ckpt_interval=min(cfg.ckpt_interval, n),
-                       log_interval=min(cfg.log_interval, n), warmup_steps=min(cfg.warmup_steps, max(n // 10, 0)))
-    return cfg.replace(model=mcfg, seed=args.seed, **changes)
+        m = cfg.model
+        cfg = cfg.replace(model=ModelConfig.sized(args.size, context=m.context, token_layout=m.token_layout,
+                                                  alignment=m.alignment, loss=m.loss, dropout=m.dropout))
+    cfg = cli_config(cfg, args, CONFIG_FLAGS)
+    if args.steps is not None or "steps" in parse_set(args.set):  # keep evaluation and checkpoints inside the run
+        n = cfg.steps
+        cfg = cfg.replace(eval_interval=min(cfg.eval_interval, n), ckpt_interval=min(cfg.ckpt_interval, n),
+                          log_interval=min(cfg.log_interval, n), warmup_steps=min(cfg.warmup_steps, max(n // 10, 0)))
+    return cfg.replace(seed=args.seed)
 
 
 def run(cfg: TrainConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, data, resume: bool = False,

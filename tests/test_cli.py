@@ -60,3 +60,104 @@ def test_every_pipeline_stage_has_one_run_signature(tmp_path):
                                                                                     {"x": 1}, 1)
     with pytest.raises(ConfigError, match="unknown stage 'shipping'"):
         stage_dir(tmp_path, "shipping", "x")
+
+
+# --- the config is the CLI: every named flag is one field of the stage's config, the same as --set PATH=VALUE ---
+import dataclasses  # noqa: E402
+
+from ntp_lite import cli  # noqa: E402
+from ntp_lite.config import check_of, override  # noqa: E402
+
+#: stage -> (its module, the arguments it requires, the flags that are not config fields: inputs, workers, modes)
+STAGE_FLAGS = {
+    "robot": ("ntp_lite.robot", [], set()),
+    "rollout": ("ntp_lite.rollouts", [], {"source", "command", "action_noise", "warmup", "jobs", "shard"}),
+    "retarget": ("ntp_lite.retarget.stage", [], {"path", "jobs", "trust_pickle"}),
+    "train": ("ntp_lite.train", ["--data", "d", "--layout", "separate"],
+              {"data", "resume", "stop_after", "size", "dagger_rounds", "dagger_episodes", "jobs"}),
+    "select": ("ntp_lite.selection", ["--checkpoints", "c"], {"checkpoints", "jobs"}),
+}
+COMMON = {"help", "preset", "seed", "out", "set"}
+
+
+def _value_at(cfg, path):
+    for part in path.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _field_at(cfg, path):
+    *head, last = path.split(".")
+    for part in head:
+        cfg = getattr(cfg, part)
+    return next(f for f in dataclasses.fields(cfg) if f.name == last)
+
+
+def _another_value(cfg, path, flag_choices):
+    """A valid value of the field at ``path`` other than the current one (None: it has no other)."""
+    current, field = _value_at(cfg, path), _field_at(cfg, path)
+    check = check_of(field)
+    if isinstance(current, bool):
+        return True
+    choices = flag_choices or (check.choices if check is not None else None)
+    if isinstance(current, str):
+        choices = choices or getattr(cfg, "VARIANTS", ())  # the robot's variants are a class table
+    if choices:
+        return next((c for c in choices if c != current), None)
+    if isinstance(current, int):
+        return current + 1
+    if isinstance(current, float):
+        return round(current * 0.9 + 0.01, 6)
+    raise AssertionError(f"{path}: no sample value for {current!r}")
+
+
+@pytest.mark.parametrize("stage", sorted(STAGE_FLAGS))
+def test_every_named_flag_sets_one_config_field_as_set_does(stage):
+    import importlib
+
+    name, required, other = STAGE_FLAGS[stage]
+    mod = importlib.import_module(name)
+    parser = cli.build_parser()
+    sub = parser._subparsers._group_actions[0].choices[stage]
+    actions = {a.dest: a for a in sub._actions}
+    dests = set(actions)
+    unmapped = dests - COMMON - other - set(mod.CONFIG_FLAGS)
+    assert not unmapped, f"{stage}: flags that set no config field and are not declared as inputs: {unmapped}"
+    base = mod.config_from_args(parser.parse_args([stage, *required]))
+    for dest, path in mod.CONFIG_FLAGS.items():
+        override(base, {path: _value_at(base, path)})  # the path is a field of the config (a rename fails here)
+        value = _another_value(base, path, actions[dest].choices)
+        if value is None:  # one valid value only (the robot's variant)
+            continue
+        flag = "--" + dest.replace("_", "-")
+        named = [flag] if value is True else [flag, str(value)]
+        via_flag = mod.config_from_args(parser.parse_args([stage, *required, *named]))
+        via_set = mod.config_from_args(parser.parse_args([stage, *required, "--set", f"{path}={json.dumps(value)}"]))
+        assert via_flag == via_set != base, (stage, flag, path)
+
+
+def test_evaluate_episodes_is_the_protocols_episodes_or_each_cells_repeats():
+    from ntp_lite import evaluate
+
+    parser = cli.build_parser()
+    for scenario, path in (("protocol", "episodes"), ("yaw", "repeats")):
+        base = ["evaluate", "--policy", "teacher", "--scenario", scenario]
+        a = evaluate.config_from_args(parser.parse_args([*base, "--episodes", "9"]))
+        b = evaluate.config_from_args(parser.parse_args([*base, "--set", f"{path}=9"]))
+        assert a == b and getattr(a, path) == 9
+
+
+def test_set_reaches_any_field_and_names_a_wrong_one(tmp_path, capsys):
+    from ntp_lite import rollouts
+
+    parser = cli.build_parser()
+    cfg = rollouts.config_from_args(parser.parse_args(
+        ["rollout", "--set", "teacher.hurry_after_steps=0", "--set", "commands.hi=[0.7, 0.15, 0.5]"]))
+    assert cfg.teacher.hurry_after_steps == 0 and cfg.commands.hi == (0.7, 0.15, 0.5)
+    for bad, says in (("teacher.nope=1", "--set RolloutConfig.teacher.nope: no such field"),
+                      ("episodes=-1", "--set RolloutConfig.episodes: expected an int >= 1"),
+                      ("episodes", "--set: 'episodes'; expected PATH=VALUE")):
+        assert cli.console(["rollout", "--out", str(tmp_path), "--set", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], err
+    assert not any(tmp_path.iterdir())

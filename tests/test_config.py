@@ -78,3 +78,22 @@ def test_check_describes_what_it_wants():
         TrainConfig(steps=0)
     with pytest.raises(ConfigError, match="d_model: 190 is not divisible"):  # a cross-field check
         ModelConfig(d_model=190)
+
+
+def test_override_is_one_dialect_for_paths_nested_dicts_and_json():
+    from ntp_lite.config import ConfigError, config_hash, override, parse_set
+    from ntp_lite.evaluate import CommandFeedback
+    from ntp_lite.rollouts import RolloutConfig
+
+    base = RolloutConfig.default()
+    by_path = override(base, {"teacher.hurry_after_steps": 0, "commands.hi": [0.7, 0.15, 0.5]})
+    by_dict = override(base, {"teacher": {"hurry_after_steps": 0}, "commands": {"hi": (0.7, 0.15, 0.5)}})
+    assert by_path == by_dict and by_path.commands.hi == (0.7, 0.15, 0.5) and override(base, {}) is base
+    json_fb = override(CommandFeedback(), parse_set(["turn_in_s=2", "envelope.hi=[0.7, 0.15, 0.5]"]))
+    py_fb = override(CommandFeedback(), {"turn_in_s": 2.0, "envelope": {"hi": (0.7, 0.15, 0.5)}})
+    assert json_fb == py_fb and config_hash(json_fb) == config_hash(py_fb)  # 2 and 2.0 are one recipe
+    for bad, says in (({"teacher.nope": 1}, "RolloutConfig.teacher.nope: no such field"),
+                      ({"episodes.x": 1}, "RolloutConfig.episodes: not a nested config"),
+                      ({"episodes": 0}, "where: RolloutConfig.episodes: expected an int >= 1")):
+        with pytest.raises(ConfigError, match=says):
+            override(base, bad, where="where: ")

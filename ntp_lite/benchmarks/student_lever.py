@@ -40,32 +40,35 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import atomic_write_text, config_hash
+from ntp_lite.config import atomic_write_text, config_hash, override
 from ntp_lite.dagger import DaggerConfig
 from ntp_lite.dagger import run as dagger_run
 from ntp_lite.dataset import open_dataset
 from ntp_lite.evaluate import CommandFeedback, EvalConfig, StudentFactory, evaluate
-from ntp_lite.rollouts import CommandRange, RolloutConfig, rollout
+from ntp_lite.rollouts import RolloutConfig, rollout
 from ntp_lite.train import TrainConfig, train
+
+
+def configs(spec: dict) -> tuple[RolloutConfig, TrainConfig, EvalConfig, CommandFeedback | None]:
+    """The row's data, training and evaluation configs and its loop: the default preset's with the spec's keys (the
+    sub-dicts in :func:`ntp_lite.config.override`'s dialect)."""
+    base = RolloutConfig.default()
+    named = {"episodes": "episodes", "noise": "action_noise_levels", "warmups": "warmup_levels",
+             "pushes": "push_probability", "perturbed_starts": "perturbed_start_fraction",
+             "command_changes": "command_changes", "keep_before_fall": "keep_before_fall"}
+    cfg = override(base, {"teacher": spec.get("teacher", {}), "commands": spec.get("commands", {}),
+                          **{path: spec[key] for key, path in named.items() if key in spec}})
+    tcfg = override(TrainConfig.default(), spec.get("train", {}))
+    if "context" in spec:
+        tcfg = override(tcfg, {"model.context": spec["context"]})
+    ecfg = dataclasses.replace(EvalConfig.default(), episodes=spec.get("eval_episodes", 245))
+    return cfg, tcfg, ecfg, feedback_of(spec)
 
 
 def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     t0 = time.perf_counter()
-    base = RolloutConfig.default()
-    cfg = dataclasses.replace(
-        base, teacher=dataclasses.replace(base.teacher, **spec.get("teacher", {})),
-        episodes=spec.get("episodes", base.episodes),
-        commands=command_range(spec.get("commands", {}), base.commands),
-        action_noise_levels=tuple(spec.get("noise", base.action_noise_levels)),
-        warmup_levels=tuple(spec.get("warmups", base.warmup_levels)),
-        push_probability=spec.get("pushes", base.push_probability),
-        perturbed_start_fraction=spec.get("perturbed_starts", base.perturbed_start_fraction),
-        command_changes=spec.get("command_changes", base.command_changes),
-        keep_before_fall=spec.get("keep_before_fall", base.keep_before_fall))
+    cfg, tcfg, ecfg, feedback = configs(spec)
     data = rollout(cfg, out / "data", seed=spec.get("seed", 0), jobs=jobs, progress=False)
-    tcfg = TrainConfig.default().replace(**spec.get("train", {}))
-    if "context" in spec:
-        tcfg = tcfg.replace(model=tcfg.model.replace(context=spec["context"]))
     rounds = []
     # one folder per training config and DAgger spec, so rows that share data (e.g. training seeds) never overwrite
     # each other's checkpoints or evaluations
@@ -76,8 +79,6 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
         tr, rounds = dagger_run(tcfg, [open_dataset(out / "data")], out / f"dagger-{run_id}", dcfg, jobs=jobs)
     else:
         tr = train(tcfg, [open_dataset(out / "data")], out / f"train-{run_id}", progress=False)
-    ecfg = dataclasses.replace(EvalConfig.default(), episodes=spec.get("eval_episodes", 245))
-    feedback = feedback_of(spec)
     if feedback is not None:
         run_id += f"-feedback-{config_hash(feedback)}"
     res = evaluate(StudentFactory(tr.checkpoint, feedback=feedback), ecfg, seed=0, jobs=jobs)
@@ -96,21 +97,9 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
 
 
 def feedback_of(spec: dict) -> CommandFeedback | None:
-    """The row's command-feedback loop: ``spec["feedback"]`` as ``CommandFeedback`` overrides (its ``envelope`` as
-    ``CommandRange`` overrides), or None without the key."""
-    if "feedback" not in spec:
-        return None
-    fb = dict(spec["feedback"])
-    if "envelope" in fb:
-        fb["envelope"] = command_range(fb["envelope"])
-    return CommandFeedback(**fb)
-
-
-def command_range(overrides: dict, base: CommandRange | None = None) -> CommandRange:
-    """``base`` (default: ``CommandRange()``) with a spec's JSON overrides; JSON lists become the tuples its
-    per-axis fields hold, scalars (``yaw_limit_fast``, ``fast_speed``) stay scalars."""
-    return dataclasses.replace(base or CommandRange(),
-                               **{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
+    """The row's command-feedback loop: ``spec["feedback"]`` as ``CommandFeedback`` overrides (``envelope`` a nested
+    ``CommandRange``), or None without the key."""
+    return None if "feedback" not in spec else override(CommandFeedback(), spec["feedback"])
 
 
 def lever_of(spec: dict) -> tuple[str, int, int]:

@@ -25,6 +25,7 @@ from multiprocessing import Pool
 
 import numpy as np
 
+from ntp_lite.config import override, parse_set
 from ntp_lite.evaluate import EvalConfig, TeacherPolicy, evaluate
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
@@ -43,7 +44,7 @@ def _episode(args):
 
 def basin(sigma: float, episodes: int, warmup: float = 1.0, seed: int = 0, jobs: int = 2, **teacher) -> dict:
     base = RolloutConfig.default()
-    cfg = dataclasses.replace(base, teacher=TeacherConfig(**teacher), warmup=warmup,
+    cfg = dataclasses.replace(base, teacher=override(TeacherConfig(), teacher, where="--set "), warmup=warmup,
                               warmup_levels=(), action_noise_levels=(sigma,))
     with Pool(jobs) as pool:
         rows = pool.map(_episode, [(cfg, seed + i) for i in range(episodes)])
@@ -57,7 +58,8 @@ def basin(sigma: float, episodes: int, warmup: float = 1.0, seed: int = 0, jobs:
 
 def protocol(episodes: int, jobs: int = 2, **teacher) -> dict:
     cfg = dataclasses.replace(EvalConfig.default(), episodes=episodes)
-    res = evaluate(functools.partial(TeacherPolicy, TeacherConfig(**teacher)), cfg, seed=0, jobs=jobs)
+    teacher_cfg = override(TeacherConfig(), teacher, where="--set ")
+    res = evaluate(functools.partial(TeacherPolicy, teacher_cfg), cfg, seed=0, jobs=jobs)
     return {"protocol_episodes": episodes, "teacher": teacher, **res.summary(cfg.bootstrap, 0)}
 
 
@@ -73,10 +75,7 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="TeacherConfig override, e.g. swing_feedback=0 (repeatable)")
     a = p.parse_args()
-    over = {}
-    for item in a.set:
-        k, _, v = item.partition("=")
-        over[k] = json.loads(v)
+    over = parse_set(a.set)
     if (a.sigma is None) == (a.protocol is None):
         p.error("give one of --sigma and --protocol")
     if a.protocol is not None:

@@ -10,7 +10,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, Presets, atomic_write_text, for_preset, param, stage_dir, to_dict
+from ntp_lite.config import (
+    ConfigError,
+    Presets,
+    add_set_flag,
+    atomic_write_text,
+    cli_config,
+    for_preset,
+    param,
+    stage_dir,
+    to_dict,
+)
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.motion import SOURCES, ClipRequest, MotionClip, MotionError, clip_for, get_source
 from ntp_lite.retarget.observe import observations
@@ -246,14 +256,17 @@ def add_cli_arguments(parser) -> None:
         action="store_true",
         help="allow loading pickle-based inputs (PHALP .pkl): only for files you trust",
     )
+    add_set_flag(parser)
+
+
+#: the named flags that set a field of RetargetRunConfig (argparse dest -> field path)
+CONFIG_FLAGS = {"source": "source", "clips": "clips", "clip_seconds": "clip_seconds"}
+
+
+def config_from_args(args) -> RetargetRunConfig:
+    return cli_config(for_preset(RetargetRunConfig, args.preset), args, CONFIG_FLAGS)
 
 
 def run_cli(args) -> dict:
-    cfg = for_preset(RetargetRunConfig, args.preset)
-    over = {"source": args.source}
-    if args.clips is not None:
-        over["clips"] = args.clips
-    if args.clip_seconds is not None:
-        over["clip_seconds"] = args.clip_seconds
-    cfg = dataclasses.replace(cfg, **over)
-    return run(cfg, args.out, seed=args.seed, jobs=args.jobs, path=args.path, trusted=args.trust_pickle)
+    return run(config_from_args(args), args.out, seed=args.seed, jobs=args.jobs, path=args.path,
+               trusted=args.trust_pickle)
