@@ -102,18 +102,6 @@ class ModelConfig(Presets):
         d, h, l = SIZES[size]
         return cls(**{"d_model": d, "n_head": h, "n_layer": l, **overrides})
 
-    @classmethod
-    def small(cls) -> ModelConfig:
-        return cls.sized("small")
-
-    @classmethod
-    def medium(cls) -> ModelConfig:
-        return cls.sized("medium")
-
-    @classmethod
-    def large(cls) -> ModelConfig:
-        return cls.sized("large")
-
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)
 
