@@ -86,9 +86,16 @@ class Check:
         return what + (" (or None)" if self.optional else "")
 
 
-def param(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING, **check: Any):
-    """A config field with a declared :class:`Check`, e.g. ``step_period: float = param(0.36, gt=0, unit="s")``."""
-    return dataclasses.field(default=default, default_factory=default_factory, metadata={"check": Check(**check)})
+def param(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING, added: bool = False,
+          **check: Any):
+    """A config field with a declared :class:`Check`, e.g. ``step_period: float = param(0.36, gt=0, unit="s")``.
+
+    ``added=True`` marks a field added after artifacts were made: :func:`to_dict` (and so :func:`config_hash` and every
+    config JSON an artifact carries) leaves it out while it holds its default, so adding an opt-in field changes no
+    existing config hash (no cached dataset, run or row goes stale); set to anything else, it counts like every
+    field."""
+    return dataclasses.field(default=default, default_factory=default_factory,
+                             metadata={"check": Check(**check), "added": added})
 
 
 def check_of(field: dataclasses.Field) -> Check | None:
@@ -149,9 +156,11 @@ def for_preset(cls: type[C], name: str | None = None) -> C:
 
 
 def to_dict(cfg: Any) -> Any:
-    """A JSON-ready view of a (nested) config dataclass."""
+    """A JSON-ready view of a (nested) config dataclass. A field declared ``added`` (:func:`param`) is left out while
+    it holds its default, so the configs, hashes and artifacts made before it was added stay what they were."""
     if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
-        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)
+                if not (f.metadata.get("added") and getattr(cfg, f.name) == f.default)}
     if isinstance(cfg, (list, tuple)):
         return [to_dict(v) for v in cfg]
     if isinstance(cfg, dict):
@@ -242,7 +251,7 @@ def parse_set(items: list[str] | None, flag: str = "--set") -> dict[str, Any]:
 
 
 def config_hash(*cfgs: Any, length: int = 12) -> str:
-    """Stable short hash of one or more configs (sorted-key JSON, SHA-256)."""
+    """Stable short hash of one or more configs (sorted-key JSON of :func:`to_dict`, SHA-256)."""
     blob = json.dumps([to_dict(c) for c in cfgs], sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:length]
 

@@ -169,7 +169,7 @@ class CommandFeedback(Validated):
     # the same for the commanded forward speed (opt-in; 0 = off): its lag is a position error along the path, which
     # the loop's forward correction can catch up inside the envelope, where a heading lag at the envelope's yaw cap
     # cannot be
-    speed_in_s: float = param(0.0, ge=0, unit="s")
+    speed_in_s: float = param(0.0, ge=0, unit="s", added=True)
     start_s: float = param(1.0, ge=0, unit="s")  # no correction before this time into the episode
     ramp_s: float = param(2.0, ge=0, unit="s")  # then the correction's share grows linearly to 1 over this time
     envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed

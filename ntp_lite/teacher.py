@@ -99,6 +99,11 @@ class TeacherConfig(Presets):
     # basin under noise, but its data trained a worse student (research log, "Ankle strategy")
     ankle_gain: float = param(0.0, ge=0, le=20)
     ankle_cop_limit: tuple[float, float] = param((0.06, 0.025), ge=0, le=0.1, length=2, unit="m")
+    # which foot takes the first step of an episode: "right" (always; the reference teacher), or "inner": the inner
+    # foot of the turn the first commanded yaw rate asks for (the left one in a left turn), so that a left turn
+    # starts as the mirror image of a right turn (the students' falls are left-turning starts: research log, "Which
+    # foot steps first in a fast turning start")
+    first_step: str = param("right", choices=("right", "inner"), added=True)
 
     def _cross_checks(self):
         if self.alip_height >= self.torso_height + 0.05:
@@ -149,6 +154,7 @@ class Teacher:
         self.steps_taken = 0
         self.prev_sw = None  # last tick's swing-foot target (swing_feedback)
         self.phase = 0.0
+        self.started = False  # the first tick decides the first step (first_step)
 
     def _slew(self, command) -> np.ndarray:
         c = np.asarray(command, float)
@@ -159,6 +165,10 @@ class Teacher:
     def act(self, data: mujoco.MjData, command) -> tuple[np.ndarray, dict]:
         """One 50 Hz tick. ``command`` = (vx [m/s], vy [m/s], yaw rate [rad/s]) in the heading frame."""
         cfg, m = self.cfg, self.model
+        if not self.started:
+            self.started = True
+            if cfg.first_step == "inner" and float(np.asarray(command, float)[2]) > 0:
+                self.stance = 1  # right stance: the left foot steps first
         vx, vy, wz = self._slew(command)
         T = cfg.step_period
         t = float(data.time)

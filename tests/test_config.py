@@ -97,3 +97,20 @@ def test_override_is_one_dialect_for_paths_nested_dicts_and_json():
                       ({"episodes": 0}, "where: RolloutConfig.episodes: expected an int >= 1")):
         with pytest.raises(ConfigError, match=says):
             override(base, bad, where="where: ")
+
+
+def test_an_added_field_at_its_default_changes_no_config_hash():
+    import dataclasses as dc
+
+    from ntp_lite.config import config_hash, param
+
+    @dc.dataclass(frozen=True)
+    class Old:
+        a: float = 1.0
+
+    @dc.dataclass(frozen=True)
+    class New:
+        a: float = 1.0
+        b: str = param("off", added=True)
+
+    assert config_hash(Old()) == config_hash(New()) != config_hash(New(b="on"))

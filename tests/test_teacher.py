@@ -414,3 +414,18 @@ def test_teacher_tick_comes_from_the_env_and_a_bad_one_is_named(env):
     assert p2 == pytest.approx(2 * p1) and np.allclose(c2, 2 * c1)  # clock and slew scale with the tick
     with pytest.raises(ConfigError, match="control_dt"):
         Teacher(env.model, control_dt=0.0)
+
+
+def test_the_inner_foot_steps_first_when_asked():
+    """first_step="inner": a left turn starts in right stance (the left foot swings first), a right turn and a
+    straight walk as the reference teacher does; the reference teacher always starts in left stance."""
+    from ntp_lite.sim import DigitEnv
+    from ntp_lite.teacher import Teacher, TeacherConfig
+
+    env = DigitEnv()
+    for first, yaw, stance in (("inner", 0.3, 1), ("inner", -0.3, 0), ("inner", 0.0, 0), ("right", 0.3, 0)):
+        env.reset(options={"command": (0.5, 0.0, yaw)})
+        t = Teacher(env.model, TeacherConfig(first_step=first))
+        t.reset(env.data)
+        _, info = t.act(env.data, (0.5, 0.0, yaw))
+        assert info["stance"] == stance, (first, yaw)
