@@ -26,9 +26,9 @@ _EXPORTS: dict[str, str] = {
     "RolloutConfig": "ntp_lite.rollouts",
     "rollout": "ntp_lite.rollouts",
     "run_episode": "ntp_lite.rollouts",
-    "EvalConfig": "ntp_lite.evaluate",
-    "TeacherPolicy": "ntp_lite.evaluate",
-    "Policy": "ntp_lite.evaluate",
+    "EvalConfig": "ntp_lite.evaluate.scenarios",
+    "TeacherPolicy": "ntp_lite.evaluate.policies",
+    "Policy": "ntp_lite.evaluate.policies",
 }
 _EXPORTS.update({name: "ntp_lite.dataset" for name in (
     "OBS_DIM", "ACTION_DIM", "FPS", "OBS_FIELDS", "OBS_NAMES", "ACTION_NAMES", "JOINT_NAMES", "TASKS", "Episode",

@@ -124,7 +124,7 @@ def test_bad_eval_config_names_the_field(field, value):
 
 # ----------------------------------------------------------------------------------------------------
 # scenarios
-from ntp_lite.evaluate import SCENARIOS, _world, run_cases  # noqa: E402
+from ntp_lite.evaluate import SCENARIOS, run_cases, world_model  # noqa: E402
 from ntp_lite.sim import EnvConfig  # noqa: E402
 
 
@@ -149,8 +149,8 @@ def test_world_applies_friction_payload_and_legs():
     import mujoco
 
     env_cfg = EnvConfig.tiny()
-    plain = _world(env_cfg, np.nan, 0.0, 1.0)
-    heavy = _world(env_cfg, 0.3, 10.0, 1.1)
+    plain = world_model(env_cfg, np.nan, 0.0, 1.0)
+    heavy = world_model(env_cfg, 0.3, 10.0, 1.1)
     floor = mujoco.mj_name2id(plain, mujoco.mjtObj.mjOBJ_GEOM, "floor")
     assert plain.geom_friction[floor, 0] == 1.0 and heavy.geom_friction[floor, 0] == pytest.approx(0.3)
     assert heavy.body_subtreemass[0] == pytest.approx(plain.body_subtreemass[0] + 10.0)
@@ -159,9 +159,9 @@ def test_world_applies_friction_payload_and_legs():
 
 def test_cases_of_several_worlds_come_back_in_order_and_a_shove_is_a_fall():
     cfg = dataclasses.replace(EvalConfig.tiny(), seconds=1.5, batch=3)
-    from ntp_lite.evaluate import _cases
+    from ntp_lite.evaluate import cases_table
 
-    cases = _cases([{"cell": "a", "vx": 0.3, "friction": 0.5}, {"cell": "shove", "vx": 0.3, "push_fx": 3000.0,
+    cases = cases_table([{"cell": "a", "vx": 0.3, "friction": 0.5}, {"cell": "shove", "vx": 0.3, "push_fx": 3000.0,
                     "push_time": 0.5, "push_duration": 0.2}, {"cell": "b", "vx": 0.3, "friction": 0.5},
                     {"cell": "c", "vx": 0.3}])
     res = run_cases(teacher_factory, cases, cfg)
@@ -179,7 +179,7 @@ def test_cases_of_several_worlds_come_back_in_order_and_a_shove_is_a_fall():
 def test_a_batch_drops_its_ended_episodes_from_the_policy_and_keeps_every_record():
     """Episodes that fell leave the policy's batch (down to MIN_POLICY_BATCH rows, padded with ended ones) and the
     batch stops once all have ended; each episode is still exactly the one it is alone (the teacher is per env)."""
-    from ntp_lite.evaluate import MIN_POLICY_BATCH, TeacherPolicy, _cases, run_batch
+    from ntp_lite.evaluate import MIN_POLICY_BATCH, TeacherPolicy, cases_table, run_batch
 
     env_cfg = dataclasses.replace(EnvConfig.default(), episode_seconds=1.2)
     shove = {"push_fx": 3000.0, "push_duration": 0.2}
@@ -197,17 +197,17 @@ def test_a_batch_drops_its_ended_episodes_from_the_policy_and_keeps_every_record
             return super().act(obs)
 
     policy = Recording()
-    together = run_batch(policy, _cases(rows), env_cfg)
+    together = run_batch(policy, cases_table(rows), env_cfg)
     assert together["fell"].tolist() == [True] * 4 + [False] * 2
     assert policy.sizes[0] == 6 and min(policy.sizes) == MIN_POLICY_BATCH == policy.sizes[-1]
     assert all(a >= b for a, b in zip(policy.sizes, policy.sizes[1:], strict=False))
     for i, row in enumerate(rows):
-        alone = run_batch(TeacherPolicy(), _cases([row]), env_cfg)
+        alone = run_batch(TeacherPolicy(), cases_table([row]), env_cfg)
         for key in ("xy", "yaw", "qj", "dqj", "feet", "contact", "fell", "fall_time"):
             np.testing.assert_array_equal(together[key][i], alone[key][0], err_msg=f"{key} of episode {i}")
     # all ended: the batch stops and the record repeats the last tick
     policy = Recording()
-    ended = run_batch(policy, _cases(rows[:2]), env_cfg)
+    ended = run_batch(policy, cases_table(rows[:2]), env_cfg)
     assert ended["fell"].all() and len(policy.sizes) < env_cfg.max_steps
     last = int(round(np.nanmax(ended["fall_time"]) / env_cfg.control_dt)) - 1  # the tick the last one fell
     np.testing.assert_array_equal(ended["xy"][:, -1], ended["xy"][:, last])
