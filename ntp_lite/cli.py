@@ -3,8 +3,8 @@
 Each stage lives in its own module, which provides ``add_cli_arguments(parser)`` and ``run_cli(args) -> dict``; a
 pipeline stage's ``run_cli`` builds its config from the flags and calls the module's ``run(cfg, out, *, seed, jobs,
 …inputs) -> dict``, the function ``reproduce`` and users' scripts call too. This file only adds the common flags
-(``--preset``, ``--seed``, ``--out``), dispatches, and prints the stage's metrics as one JSON object on the last
-line of stdout.
+(``--preset``, ``--seed``, ``--out``, and ``--jobs`` for the stages that split their work), dispatches, and prints the
+stage's metrics as one JSON object on the last line of stdout.
 """
 
 from __future__ import annotations
@@ -34,6 +34,10 @@ STAGES: dict[str, tuple[str, str]] = {
 }
 
 
+#: the stages whose work splits over worker processes (``--jobs``; the ``jobs`` of every stage's ``run``)
+PARALLEL = ("rollout", "retarget", "train", "select", "evaluate", "study")
+
+
 def load_stage(name: str):
     return importlib.import_module(STAGES[name][0])
 
@@ -47,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="config preset (default: tiny when NTP_LITE_TINY=1, else default)")
         p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
         p.add_argument("--out", default="runs", help="output folder for artifacts (default runs/)")
+        if name in PARALLEL:
+            p.add_argument("--jobs", type=int, default=1, help="parallel worker processes (default 1)")
         load_stage(name).add_cli_arguments(p)
     return parser
 

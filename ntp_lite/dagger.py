@@ -132,7 +132,6 @@ def add_cli_arguments(parser) -> None:
                              "followed by retraining on the aggregate (ntp_lite.dagger); 0 = off")
     parser.add_argument("--dagger-episodes", type=int, default=None, metavar="M",
                         help="student episodes per DAgger round (default: 200; tiny preset 2)")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel processes for DAgger's student rollouts")
 
 
 def run_cli(args) -> dict:

@@ -446,7 +446,6 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--warmup", type=float, default=None, metavar="SECONDS",
                         help="zero-command warm-up before walking, every episode; 0 = start walking at t = 0 "
                              "(default: the preset's per-episode mix)")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
     parser.add_argument("--shard", default=None, help="run only shards k with k %% n == i, as i/n")
     add_set_flag(parser)
 

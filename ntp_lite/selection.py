@@ -136,7 +136,6 @@ def add_cli_arguments(parser) -> None:
                              "ones; keep them with TrainConfig.keep_checkpoints)")
     parser.add_argument("--episodes", type=int, default=None,
                         help="validation episodes per candidate (default: the preset's, 100)")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
     add_set_flag(parser)
 
 

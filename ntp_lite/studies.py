@@ -388,7 +388,6 @@ def table(summary: dict):
 # ---------------------------------------------------------------------------------------------------------------
 def add_cli_arguments(parser) -> None:
     parser.add_argument("name", choices=(*STUDIES, "all"), help="which study")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel processes for data and evaluation")
     parser.add_argument("--seeds", default=None, metavar="S,S,…",
                         help="training seeds every row runs at, e.g. 0,1,2 (default: each row's own)")
     parser.add_argument("--executor", default="local", help=f"one of {', '.join(EXECUTORS)} (default local: here)")

@@ -119,7 +119,6 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--command-feedback", action="store_true",
                         help="student only, opt-in, not the paper's: correct the command it sees by its measured "
                              "error to the commanded path (CommandFeedback's gains and limits)")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
     add_set_flag(parser)
 
 

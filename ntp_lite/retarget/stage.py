@@ -250,7 +250,6 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument(
         "--clip-seconds", type=float, default=None, help="clip length [s] (default: the preset's)"
     )
-    parser.add_argument("--jobs", type=int, default=1, help="parallel workers (default 1)")
     parser.add_argument(
         "--trust-pickle",
         action="store_true",
