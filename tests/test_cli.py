@@ -161,3 +161,16 @@ def test_set_reaches_any_field_and_names_a_wrong_one(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and says in err[0], err
     assert not any(tmp_path.iterdir())
+
+
+def test_a_zero_is_a_value_not_a_missing_flag():
+    from argparse import Namespace
+
+    from ntp_lite.config import cli_config
+    from ntp_lite.train import TrainConfig
+
+    base = TrainConfig.default().replace(action_input_noise=0.3)
+    flags = {"action_input_noise": "action_input_noise", "staged": "staged"}
+    given = cli_config(base, Namespace(action_input_noise=0, staged=False, set=[]), flags)
+    left_out = cli_config(base, Namespace(action_input_noise=None, staged=False, set=[]), flags)
+    assert given.action_input_noise == 0.0 and left_out.action_input_noise == 0.3 and not given.staged
