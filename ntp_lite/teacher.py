@@ -165,10 +165,12 @@ class Teacher:
     def act(self, data: mujoco.MjData, command) -> tuple[np.ndarray, dict]:
         """One 50 Hz tick. ``command`` = (vx [m/s], vy [m/s], yaw rate [rad/s]) in the heading frame."""
         cfg, m = self.cfg, self.model
-        if not self.started:
+        if not self.started and (self.phase > 0 or np.any(np.asarray(command, float) != 0)):
+            # the first tick that shows a command (the env's low-pass holds it at zero on the very first tick of a
+            # start from rest) or, failing that, the second: the first step is hardly begun, so it may still change
             self.started = True
-            if cfg.first_step == "inner" and float(np.asarray(command, float)[2]) > 0:
-                self.stance = 1  # right stance: the left foot steps first
+            if cfg.first_step == "inner" and float(np.asarray(command, float)[2]) > 0 and self.stance == 0:
+                self.stance, self.d0, self.prev_sw = 1, None, None  # right stance: the left foot steps first
         vx, vy, wz = self._slew(command)
         T = cfg.step_period
         t = float(data.time)

@@ -424,8 +424,12 @@ def test_the_inner_foot_steps_first_when_asked():
 
     env = DigitEnv()
     for first, yaw, stance in (("inner", 0.3, 1), ("inner", -0.3, 0), ("inner", 0.0, 0), ("right", 0.3, 0)):
-        env.reset(options={"command": (0.5, 0.0, yaw)})
+        env.reset(options={"command": (0.5, 0.0, yaw)})  # from rest: the env's filtered command starts at zero
         t = Teacher(env.model, TeacherConfig(first_step=first))
         t.reset(env.data)
-        _, info = t.act(env.data, (0.5, 0.0, yaw))
-        assert info["stance"] == stance, (first, yaw)
+        stances = []
+        for _ in range(3):
+            targets, info = t.act(env.data, env.command)
+            stances.append(info["stance"])
+            env.step(targets)
+        assert stances[1:] == [stance, stance], (first, yaw, stances)
