@@ -10,10 +10,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ntp_lite.config import (
-    Validated,
-    param,
-)
+from ntp_lite.config import Validated, param
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import OBS_FIELDS
 from ntp_lite.rollouts import CommandRange

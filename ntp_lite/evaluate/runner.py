@@ -9,9 +9,7 @@ import mujoco
 import numpy as np
 import pandas as pd
 
-from ntp_lite.config import (
-    ConfigError,
-)
+from ntp_lite.config import ConfigError
 from ntp_lite.evaluate.metrics import EvalResult, reference_path
 from ntp_lite.evaluate.policies import Policy, bind
 from ntp_lite.evaluate.scenarios import SCENARIOS, EvalConfig

@@ -8,11 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from ntp_lite.config import (
-    ConfigError,
-    Presets,
-    param,
-)
+from ntp_lite.config import ConfigError, Presets, param
 
 
 @dataclass(frozen=True)
