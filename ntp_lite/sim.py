@@ -156,7 +156,32 @@ class Drive:
         return k
 
 
-class DigitEnv(gym.Env):
+class Driven:
+    """The command and push API of a face that steps with a :class:`Drive` (``self.drive``): ``DigitEnv`` and the
+    dm_control task of ``ntp_lite.suite`` offer it alike."""
+
+    drive: Drive
+
+    @property
+    def command(self) -> np.ndarray:
+        """The filtered command the observation holds (vx [m/s], vy [m/s], yaw rate [rad/s])."""
+        return self.drive.command
+
+    @property
+    def command_raw(self) -> np.ndarray:
+        """The command as last set, before the low-pass."""
+        return self.drive.command_raw
+
+    def set_command(self, command) -> None:
+        """Change the raw command (vx [m/s], vy [m/s], yaw rate [rad/s]); the filtered one follows."""
+        self.drive.set_command(command)
+
+    def push(self, force_xy, duration: float) -> None:
+        """Apply a horizontal force [N] to the torso for ``duration`` seconds from the next control step on."""
+        self.drive.push(force_xy, duration)
+
+
+class DigitEnv(Driven, gym.Env):
     """Digit-like humanoid on flat ground (see module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -175,25 +200,6 @@ class DigitEnv(gym.Env):
         self._renderer = None
         self.drive = Drive(self.config, self.action_low, self.action_high)
         self.steps = 0
-
-    @property
-    def command(self) -> np.ndarray:
-        """The filtered command the observation holds (vx [m/s], vy [m/s], yaw rate [rad/s])."""
-        return self.drive.command
-
-    @property
-    def command_raw(self) -> np.ndarray:
-        """The command as last set, before the low-pass."""
-        return self.drive.command_raw
-
-    # -- commands ------------------------------------------------------------------------------------------------
-    def set_command(self, command) -> None:
-        """Change the raw command (vx [m/s], vy [m/s], yaw rate [rad/s]); the filtered one follows."""
-        self.drive.set_command(command)
-
-    def push(self, force_xy, duration: float) -> None:
-        """Apply a horizontal force [N] to the torso for ``duration`` seconds from now."""
-        self.drive.push(force_xy, duration)
 
     # -- gym API ---------------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -29,12 +29,12 @@ from dm_env import specs
 
 from ntp_lite.layout import ACTION_DIM, OBS_DIM
 from ntp_lite.robot import Indices, build_model
-from ntp_lite.sim import Drive, EnvConfig, fallen, joint_ranges, observe, state_ok
+from ntp_lite.sim import Drive, Driven, EnvConfig, fallen, joint_ranges, observe, state_ok
 
 TASKS = ("walk",)
 
 
-class Walk(control.Task):
+class Walk(Driven, control.Task):
     """Follow a (vx [m/s], vy [m/s], yaw rate [rad/s]) command; ``set_command`` changes it mid-episode.
 
     The command, its low-pass, the targets' clipping and the push are ``ntp_lite.sim.Drive``'s, as in ``DigitEnv``.
@@ -48,21 +48,6 @@ class Walk(control.Task):
         self.drive = Drive(config, *joint_ranges(model, Indices.of(model)))
         self.drive.reset(command, command_settled)
         self.idx: Indices | None = None
-
-    @property
-    def command(self) -> np.ndarray:
-        """The filtered command the observation holds."""
-        return self.drive.command
-
-    @property
-    def command_raw(self) -> np.ndarray:
-        return self.drive.command_raw
-
-    def set_command(self, command) -> None:
-        self.drive.set_command(command)
-
-    def push(self, force_xy, duration: float) -> None:
-        self.drive.push(force_xy, duration)
 
     # --- dm_control.rl.control.Task -----------------------------------------------------------------------------
     def initialize_episode(self, physics: Physics) -> None:
