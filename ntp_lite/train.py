@@ -372,7 +372,6 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     normalizer = Normalizer.from_episodes(train_eps)
     win = EpisodeWindows(train_eps, mcfg, normalizer)
     complete_eps = [e for e in train_eps if bool(np.any(e.has_action))]
-    win_ft = EpisodeWindows(complete_eps, mcfg, normalizer) if cfg.staged else win
     val_win = EpisodeWindows(val_eps, mcfg, normalizer)
     val_idx = np.arange(len(val_win))
     if len(val_idx) > cfg.val_max_windows:
@@ -380,6 +379,9 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     if len(win) == 0:
         raise TrainError(f"{[str(d.root) for d in datasets]}: episodes are too short to make a window "
                          f"(need at least 2 frames)")
+    data = RunData(windows=win, finetune=EpisodeWindows(complete_eps, mcfg, normalizer) if cfg.staged else win,
+                   val=val_win, val_idx=val_idx, normalizer=normalizer, train_episodes=len(train_eps),
+                   val_episodes=len(val_eps), val_source=val_source, summary=data_summary(datasets))
 
     device = _resolve_device(cfg)
     rank, world = _dist_setup(device.type)
@@ -392,9 +394,8 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True)
     try:
-        return _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device, rank, world, run_hash,
-                           resume, stop_after, progress, len(train_eps), len(val_eps), val_source,
-                           data_summary(datasets))
+        return _train_loop(cfg, workdir, data, Process(device, rank, world), run_hash, resume=resume,
+                           stop_after=stop_after, progress=progress)
     finally:
         torch.set_num_threads(prev_threads)
         torch.use_deterministic_algorithms(prev_det)
@@ -434,24 +435,69 @@ def train_step(model: NTPTransformer, opt: torch.optim.Optimizer, batch: Batch, 
     return _all_reduce(loss.detach().clone(), world)
 
 
-def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device, rank, world, run_hash, resume,
-                stop_after, progress, n_train_eps, n_val_eps, val_source, data) -> TrainResult:
+@dataclass(frozen=True)
+class RunData:
+    """The windows one run trains and validates on, fixed before its first step."""
+
+    windows: EpisodeWindows  # training windows (every episode)
+    finetune: EpisodeWindows  # the fine-tuning stage's (complete episodes only); ``windows`` when not staged
+    val: EpisodeWindows
+    val_idx: np.ndarray  # the validation windows used (a fixed, seeded subset when there are more)
+    normalizer: Normalizer
+    train_episodes: int
+    val_episodes: int
+    val_source: str
+    summary: list[dict]  # :func:`data_summary`, stored in every checkpoint
+
+
+@dataclass(frozen=True)
+class Process:
+    """Where this process trains: its device and its place among ``world`` torchrun processes."""
+
+    device: torch.device
+    rank: int = 0
+    world: int = 1
+
+
+def _resume(workdir: Path, model, opt, run_hash: str) -> int:
+    """Load the run's last checkpoint into ``model`` and ``opt`` -> the step it was written at (0: none)."""
+    state_path = workdir / "train_state.safetensors"
+    if not state_path.is_file():
+        return 0
+    tensors, meta = read_safetensors(state_path)
+    if meta.get("config_hash") != run_hash:
+        raise TrainError(f"{state_path}: field 'config_hash' is {meta.get('config_hash')!r}, this run is "
+                         f"{run_hash!r}: the checkpoint belongs to another config or data")
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    _load_optimizer(opt, tensors, meta["param_groups"])
+    return int(meta["step"])
+
+
+def _step_batch(cfg: TrainConfig, data: RunData, step: int, proc: Process) -> Batch:
+    """This process's slice of step ``step``'s batch: windows drawn by a generator seeded by (seed, step), so a
+    resumed run or one split over torchrun processes sees the same batches; the previous-action inputs carry
+    ``action_input_noise`` (the targets stay clean)."""
+    stage = stage_at(cfg, step)
+    w = data.finetune if stage == "finetune" else data.windows
+    idx = np.random.default_rng([cfg.seed, step]).integers(0, len(w), cfg.batch_size)
+    b = w.batch(idx[proc.rank::proc.world], predict_actions=stage != "pretrain").to(proc.device)
+    if cfg.action_input_noise > 0:
+        g = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, step, 3]).integers(2**62)))
+        noise = torch.randn(b.prev_action.shape, generator=g).to(proc.device) * cfg.action_input_noise
+        b.prev_action = torch.where(b.prev_has[..., None], b.prev_action + noise, b.prev_action)
+    return b
+
+
+def _train_loop(cfg: TrainConfig, workdir: Path, data: RunData, proc: Process, run_hash: str, *, resume: bool,
+                stop_after: int | None, progress: bool | None) -> TrainResult:
     from tqdm.auto import tqdm
 
     torch.manual_seed(cfg.seed)
-    model = NTPTransformer(cfg.model).to(device)
+    model = NTPTransformer(cfg.model).to(proc.device)
     opt = make_optimizer(model, cfg)
-    start = 0
-    state_path, log_path = workdir / "train_state.safetensors", workdir / "log.csv"
-    if resume and state_path.is_file():
-        tensors, meta = read_safetensors(state_path)
-        if meta.get("config_hash") != run_hash:
-            raise TrainError(f"{state_path}: field 'config_hash' is {meta.get('config_hash')!r}, this run is "
-                             f"{run_hash!r}: the checkpoint belongs to another config or data")
-        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        _load_optimizer(opt, tensors, meta["param_groups"])
-        start = int(meta["step"])
-    if rank == 0:
+    start = _resume(workdir, model, opt, run_hash) if resume else 0
+    log_path, lead = workdir / "log.csv", proc.rank == 0
+    if lead:
         workdir.mkdir(parents=True, exist_ok=True)
         write_config_json(workdir / "config.json", train=cfg)
     rows = _read_log(log_path, start) if start else []
@@ -459,58 +505,51 @@ def _train_loop(cfg, workdir, win, win_ft, val_win, val_idx, normalizer, device,
     model.train()
     train_time, samples, last_loss = 0.0, 0, float("nan")
     val: dict = {"val_prediction_error": None, "val_state_error": None, "val_action_error": None}
-    quiet = rank != 0 or progress is False
+    quiet = not lead or progress is False
     bar = tqdm(total=cfg.steps, initial=start, desc="train", dynamic_ncols=True,
                disable=True if quiet else (None if progress is None else False))
     t_run = time.perf_counter()
-    step = start
     kept = set(cfg.kept_steps())
     for step in range(start, end):
         t0 = time.perf_counter()
-        stage = stage_at(cfg, step)
-        lr = learning_rate(cfg, step)
+        stage, lr = stage_at(cfg, step), learning_rate(cfg, step)
         for g in opt.param_groups:
             g["lr"] = lr
-        w = win_ft if stage == "finetune" else win
-        idx = np.random.default_rng([cfg.seed, step]).integers(0, len(w), cfg.batch_size)
-        b = w.batch(idx[rank::world], predict_actions=stage != "pretrain").to(device)
-        if cfg.action_input_noise > 0:  # corrupt the previous-action context only; targets stay clean
-            g = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, step, 3]).integers(2**62)))
-            noise = torch.randn(b.prev_action.shape, generator=g).to(device) * cfg.action_input_noise
-            b.prev_action = torch.where(b.prev_has[..., None], b.prev_action + noise, b.prev_action)
-        torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + rank)  # dropout stream: a function of the step
-        last_loss = float(train_step(model, opt, b, cfg, world))
+        b = _step_batch(cfg, data, step, proc)
+        torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + proc.rank)  # dropout stream: a function of the step
+        last_loss = float(train_step(model, opt, b, cfg, proc.world))
         train_time += time.perf_counter() - t0
         samples += cfg.batch_size
         done = step + 1
         bar.update(1)
         bar.set_postfix(loss=f"{last_loss:.4f}", stage=stage)
         is_last = done == end
-        if rank == 0 and (done % cfg.eval_interval == 0 or is_last) and len(val_idx):
-            val = validation_error(model, val_win, val_idx, device)
-        if rank == 0 and (done % cfg.log_interval == 0 or is_last):
+        if lead and (done % cfg.eval_interval == 0 or is_last) and len(data.val_idx):
+            val = validation_error(model, data.val, data.val_idx, proc.device)
+        if lead and (done % cfg.log_interval == 0 or is_last):
             rows.append({"step": done, "stage": stage, "lr": f"{lr:.6g}", "train_loss": f"{last_loss:.6g}",
                          **{k: "" if v is None else f"{v:.6g}" for k, v in val.items()},
                          "samples_per_second": f"{samples / max(train_time, 1e-9):.1f}",
                          "elapsed_s": f"{time.perf_counter() - t_run:.2f}"})
-        if rank == 0 and (done % cfg.ckpt_interval == 0 or is_last):
-            path = save_checkpoint(workdir, model, opt, normalizer, cfg, done, run_hash, extra={"data": data})
+        if lead and (done % cfg.ckpt_interval == 0 or is_last):
+            path = save_checkpoint(workdir, model, opt, data.normalizer, cfg, done, run_hash,
+                                   extra={"data": data.summary})
             if done in kept:
                 atomic_write_bytes(kept_checkpoint(workdir, done), path.read_bytes())
             _write_log(log_path, rows)
     bar.close()
-    done = end
-    if start == end and rank == 0:  # nothing left to do: report the checkpoint as it is
-        val = validation_error(model, val_win, val_idx, device) if len(val_idx) else val
-    if world > 1:  # every process reports rank 0's validation numbers
+    if start == end and lead and len(data.val_idx):  # nothing left to do: report the checkpoint as it is
+        val = validation_error(model, data.val, data.val_idx, proc.device)
+    if proc.world > 1:  # every process reports rank 0's validation numbers
         box = [val]
         torch.distributed.broadcast_object_list(box, src=0)
         val = box[0]
-    result = TrainResult(steps=done, train_loss=last_loss, **val,
+    result = TrainResult(steps=end, train_loss=last_loss, **val,
                          samples_per_second=samples / train_time if train_time else 0.0,
-                         **_run_files(workdir, cfg), n_params=model.num_parameters(), train_episodes=n_train_eps,
-                         val_episodes=n_val_eps, val_source=val_source, complete=done == cfg.steps)
-    if rank == 0 and result.complete:
+                         **_run_files(workdir, cfg), n_params=model.num_parameters(),
+                         train_episodes=data.train_episodes, val_episodes=data.val_episodes,
+                         val_source=data.val_source, complete=end == cfg.steps)
+    if lead and result.complete:
         atomic_write_text(workdir / "metrics.json",
                           json.dumps({**result.to_dict(), "config_hash": run_hash}, indent=2, sort_keys=True))
     return result
