@@ -25,7 +25,7 @@ from ntp_lite.config import ConfigError, Presets, config_hash, for_preset, param
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
-from ntp_lite.train import TrainConfig, TrainResult, config_from_args, data_id, open_data, train
+from ntp_lite.train import TrainConfig, TrainResult, config_from_args, data_id, open_data, train, with_seed
 from ntp_lite.train import add_cli_arguments as add_training_arguments
 from ntp_lite.train import run as run_training
 
@@ -117,7 +117,7 @@ def run_stage(cfg: TrainConfig, dcfg: DaggerConfig, out: str | Path, *, seed: in
               progress: bool | None = None) -> dict:
     """The ``train`` stage with DAgger rounds: :func:`run` under ``out/train/dagger-<hash>``, the student rollouts
     on ``jobs`` processes. Returns the CLI's metrics (the last round's training metrics and one row per round)."""
-    cfg = cfg.replace(seed=seed)
+    cfg = with_seed(cfg, seed)
     datasets = open_data(data)
     workdir = stage_dir(out, "train", "dagger", cfg, dcfg, data_id(datasets), seed)
     r, rounds = run(cfg, datasets, workdir, dcfg, seed=seed, jobs=jobs, progress=progress)

@@ -635,6 +635,8 @@ def config_from_args(args) -> TrainConfig:
         m = cfg.model
         cfg = cfg.replace(model=ModelConfig.sized(args.size, context=m.context, token_layout=m.token_layout,
                                                   alignment=m.alignment, loss=m.loss, dropout=m.dropout))
+    if "seed" in parse_set(args.set):
+        raise ConfigError("--set seed: the training seed is the stage's --seed flag")
     cfg = cli_config(cfg, args, CONFIG_FLAGS)
     if args.steps is not None or "steps" in parse_set(args.set):  # keep evaluation and checkpoints inside the run
         n = cfg.steps
@@ -643,18 +645,30 @@ def config_from_args(args) -> TrainConfig:
     return cfg.replace(seed=args.seed)
 
 
-def run(cfg: TrainConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, data, resume: bool = False,
+def with_seed(cfg: TrainConfig, seed: int | None) -> TrainConfig:
+    """``cfg`` with the stage's training seed (None: ``cfg.seed`` as it is). A ``cfg`` that carries another
+    non-zero seed of its own is an error, never silently replaced: one seed, set in one place."""
+    if seed is None:
+        return cfg
+    if cfg.seed not in (0, seed):
+        raise ConfigError(f"TrainConfig.seed: {cfg.seed}, but the stage was given seed={seed}; set one of them")
+    return cfg.replace(seed=seed)
+
+
+def run(cfg: TrainConfig, out: str | Path, *, seed: int | None = None, jobs: int = 1, data, resume: bool = False,
         stop_after: int | None = None, progress: bool | None = None) -> dict:
-    """The ``train`` stage: :func:`train` on ``data`` (dataset folders or opened datasets) with ``seed`` as the
-    training seed, under ``out/train/train-<hash of cfg, data>``. Returns the CLI's metrics. ``jobs`` is every
-    stage's signature; one training is one process (its threads are torch's, ``torchrun`` runs several). (The CLI's
-    ``--dagger-rounds`` is :func:`ntp_lite.dagger.run_stage`: DAgger builds on this module, not the reverse.)"""
-    cfg = cfg.replace(seed=seed)
+    """The ``train`` stage: :func:`train` on ``data`` (dataset folders or opened datasets) under
+    ``out/train/train-<hash of cfg, data>``. Returns the CLI's metrics. ``seed``, every stage's keyword, is the
+    training seed: it sets ``cfg.seed`` (None: ``cfg.seed`` as it is), and a ``cfg`` whose own seed is another
+    non-zero value is an error rather than silently replaced. ``jobs`` is every stage's signature; one training is
+    one process (its threads are torch's, ``torchrun`` runs several). (The CLI's ``--dagger-rounds`` is
+    :func:`ntp_lite.dagger.run_stage`: DAgger builds on this module, not the reverse.)"""
+    cfg = with_seed(cfg, seed)
     datasets = open_data(data)
     workdir = stage_dir(out, "train", "train", cfg, data_id(datasets))
     return train(cfg, datasets, workdir, resume=resume, stop_after=stop_after, progress=progress).to_dict()
 
 
 __all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "run", "train", "train_step", "make_optimizer",
-           "validation_error", "learning_rate", "split_episodes", "save_checkpoint", "load_model", "check_data_fits",
-           "masked_mse", "mask_token_summary"]
+           "validation_error", "learning_rate", "split_episodes", "with_seed", "save_checkpoint", "load_model",
+           "check_data_fits", "masked_mse", "mask_token_summary"]

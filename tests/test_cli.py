@@ -174,3 +174,20 @@ def test_a_zero_is_a_value_not_a_missing_flag():
     given = cli_config(base, Namespace(action_input_noise=0, staged=False, set=[]), flags)
     left_out = cli_config(base, Namespace(action_input_noise=None, staged=False, set=[]), flags)
     assert given.action_input_noise == 0.0 and left_out.action_input_noise == 0.3 and not given.staged
+
+
+def test_the_training_seed_is_set_in_one_place(tmp_path, capsys):
+    from ntp_lite.config import ConfigError
+    from ntp_lite.train import TrainConfig, with_seed
+
+    cfg = TrainConfig.tiny()
+    assert with_seed(cfg, 4).seed == 4 and with_seed(cfg.replace(seed=4), None).seed == 4
+    assert with_seed(cfg.replace(seed=4), 4).seed == 4
+    with pytest.raises(ConfigError, match="TrainConfig.seed: 4, but the stage was given seed=5"):
+        with_seed(cfg.replace(seed=4), 5)
+    data = tmp_path / "data"
+    data.mkdir()
+    assert cli.console(["train", "--data", str(data), "--out", str(tmp_path / "out"), "--set", "seed=3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--set seed: the training seed is the stage's --seed flag" in err[0], err
+    assert not (tmp_path / "out").exists()
