@@ -52,17 +52,16 @@ def story_configs(preset: str | None = None) -> dict:
 
 def story_data(preset: str | None = None, seed: int = 0, jobs: int = 1) -> dict[str, Path]:
     """The story's datasets ``{"teacher", "model_based", "retarget"}`` -> folder, built where missing (notebooks
-    02 and 03 build them; 04 and 05 read them)."""
-    from ntp_lite import rollouts
+    02 and 03 build them; 04 and 05 read them): three :mod:`ntp_lite.pipeline` steps."""
+    from ntp_lite import pipeline
     from ntp_lite.config import preset_name
-    from ntp_lite.retarget import stage as retarget
 
     preset = preset_name(preset)
     cfgs = story_configs(preset)
-    out = {src: rollouts.run(cfgs[src], story_dir(preset, "02_teacher"), seed=seed, jobs=jobs, progress=False)
-           for src in ("teacher", "model_based")}
-    out["retarget"] = retarget.run(cfgs["retarget"], story_dir(preset, "03_retargeting"), seed=seed, jobs=jobs)
-    return {k: Path(v["dataset"]) for k, v in out.items()}
+    steps = [*(pipeline.Step(src, "rollout", cfgs[src], {"progress": False}, out=story_dir(preset, "02_teacher"))
+               for src in ("teacher", "model_based")),
+             pipeline.Step("retarget", "retarget", cfgs["retarget"], out=story_dir(preset, "03_retargeting"))]
+    return {k: Path(v["dataset"]) for k, v in pipeline.run(steps, runs_root(), seed=seed, jobs=jobs).items()}
 
 
 def main_job_dataset(preset: str | None = None, source: str = "teacher", seed: int = 0) -> Path | None:

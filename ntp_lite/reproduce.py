@@ -1,21 +1,21 @@
 """``python -m ntp_lite reproduce --preset P``: every stage of the pipeline, end to end.
 
-Every stage is ``run(cfg, out, *, seed, jobs, …inputs) -> dict`` in its module (``robot``, ``rollouts``,
-``retarget``, ``train``, ``evaluate``), which its CLI subcommand also calls; this module calls them with the preset's
-configs, in pipeline order, and each names its output folder by ``config.stage_dir`` (a config hash, never
-``jobs``). Each stage's metrics are written to ``<out>/results.json`` as soon as it finishes, and
-``<out>/results.md`` holds the results table (paper number beside the kit's) and the scenario table.
-"""
+:func:`plan` is the main job as a recipe: a list of :class:`ntp_lite.pipeline.Step` (each stage's
+``run(cfg, out, *, seed, jobs, …inputs)``, the function its CLI subcommand calls, with the preset's config), in
+pipeline order; :func:`ntp_lite.pipeline.run` executes it and each stage names its output folder by
+``config.stage_dir`` (a config hash, never ``jobs``). Each stage's metrics are written to ``<out>/results.json`` as
+soon as it finishes, and ``<out>/results.md`` holds the results table (paper number beside the kit's) and the
+scenario table."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import time
-from collections.abc import Callable
 from pathlib import Path
 
+from ntp_lite import pipeline
 from ntp_lite.config import atomic_write_text, for_preset, preset_name
+from ntp_lite.pipeline import Result, Step
 
 SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  # beyond the protocol
 # The student the main job trains, evaluates and can ship (``StudentPolicy.pretrained()``): the kit's recipe. Teacher
@@ -28,41 +28,34 @@ STUDENT = (("teacher_rollouts",), {"action_input_noise": 0.3})
 RECIPES = {"kit": STUDENT[1], "paper": {}}
 
 
-def _plan(preset: str, seed: int, out: Path) -> list[tuple[str, Callable[[dict], dict]]]:
-    """(key, stage call) in pipeline order. Each call gets the results so far (the train stage reads the datasets'
-    folders, the student's evaluations the checkpoint) and runs one stage's ``run(cfg, out, …)`` with the preset's
-    config, as ``python -m ntp_lite STAGE --preset P --seed S --out DIR`` does."""
-    from ntp_lite import evaluate, robot, rollouts, train  # the stages load torch / MuJoCo: imported when run
+def plan(preset: str) -> list[Step]:
+    """The main job's recipe: every stage with the preset's config, in pipeline order, as
+    ``python -m ntp_lite STAGE --preset P --seed S --out DIR`` runs it (:mod:`ntp_lite.pipeline`)."""
+    from ntp_lite import evaluate, robot, rollouts, train  # the stages load torch / MuJoCo: imported when planned
     from ntp_lite.retarget import stage as retarget
 
     ecfg = for_preset(evaluate.EvalConfig, preset)
     rcfg = for_preset(retarget.RetargetRunConfig, preset)
+    student = Result("train", "checkpoint")
 
-    def rollout(src):
-        return lambda r: rollouts.run(rollouts.RolloutConfig.for_source(src, preset), out, seed=seed, jobs=2)
+    def evaluation(key, policy, scenario="protocol", **inputs):
+        return Step(key, "evaluate", ecfg, {"policy": policy, "scenario": scenario, **inputs})
 
-    def retarget_run(src):
-        return lambda r: retarget.run(dataclasses.replace(rcfg, source=src), out, seed=seed)
-
-    def training(data, overrides):
-        return lambda r: train.run(for_preset(train.TrainConfig, preset).replace(**overrides), out, seed=seed,
-                                   data=[r[k]["dataset"] for k in data])
-
-    def evaluation(who, scenario="protocol", feedback=None):  # who: "teacher" or "student"
-        return lambda r: evaluate.run(ecfg, out, seed=seed, jobs=2, scenario=scenario, feedback=feedback,
-                                      policy="teacher" if who == "teacher" else r["train"]["checkpoint"])
-
+    data, overrides = STUDENT
     return [
-        ("robot", lambda r: robot.run(robot.RobotConfig.default(), out, seed=seed)),
-        ("teacher_rollouts", rollout("teacher")),
-        ("model_based_rollouts", rollout("model_based")),
-        *((f"retarget_{src}", retarget_run(src)) for src in ("synthetic", "deepmimic", "video")),
-        ("evaluate_teacher", evaluation("teacher")),
-        ("train", training(*STUDENT)),
-        ("evaluate_student", evaluation("student")),
+        Step("robot", "robot", robot.RobotConfig.default()),
+        *(Step(f"{src}_rollouts", "rollout", rollouts.RolloutConfig.for_source(src, preset))
+          for src in ("teacher", "model_based")),
+        *(Step(f"retarget_{src}", "retarget", dataclasses.replace(rcfg, source=src))
+          for src in ("synthetic", "deepmimic", "video")),
+        evaluation("evaluate_teacher", "teacher"),
+        Step("train", "train", for_preset(train.TrainConfig, preset).replace(**overrides),
+             {"data": [Result(k, "dataset") for k in data]}),
+        evaluation("evaluate_student", student),
         # the same student inside the command-feedback loop (a departure, labelled in its row of the report)
-        ("evaluate_student_feedback", evaluation("student", feedback=evaluate.CommandFeedback())),
-        *((f"scenario_{sc}_{who}", evaluation(who, sc)) for sc in SCENARIOS for who in ("teacher", "student")),
+        evaluation("evaluate_student_feedback", student, feedback=evaluate.CommandFeedback()),
+        *(evaluation(f"scenario_{sc}_{who}", "teacher" if who == "teacher" else student, sc)
+          for sc in SCENARIOS for who in ("teacher", "student")),
     ]
 
 
@@ -70,12 +63,12 @@ def reproduce(preset: str | None, seed: int, out: str | Path) -> dict:
     preset = preset_name(preset)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results: dict = {}
-    for key, call in _plan(preset, seed, out):
-        t0 = time.perf_counter()
-        results[key] = {**call(results), "wall_s": round(time.perf_counter() - t0, 1)}
+
+    def done(key, results):  # each stage's metrics are on disk as soon as it finishes
         atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True, default=str) + "\n")
         print(f"[reproduce] {key}: {json.dumps(results[key], default=str)}", flush=True)
+
+    results = pipeline.run(plan(preset), out, seed=seed, jobs=2, done=done)
     return {"preset": preset, "results": str(out / "results.json"), **write_report(out, results, preset)}
 
 

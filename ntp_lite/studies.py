@@ -131,13 +131,19 @@ def data_configs(row: Row, preset: str) -> list[tuple[str, object]]:
     return out
 
 
+def data_steps(row: Row, preset: str) -> list:
+    """The row's data as pipeline steps (:mod:`ntp_lite.pipeline`), one per source, keyed by the source."""
+    from ntp_lite.pipeline import Step
+
+    pairs = zip(row.sources, data_configs(row, preset), strict=True)
+    return [Step(src, stage, cfg, {"progress": False}) for src, (stage, cfg) in pairs]
+
+
 def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list[str]:
     """The row's dataset folders, built by the rollout / retarget stages where missing."""
-    from ntp_lite import rollouts
-    from ntp_lite.retarget import stage as retarget
+    from ntp_lite import pipeline
 
-    return [(rollouts.run(cfg, out, seed=seed, jobs=jobs, progress=False) if stage == "rollout"
-             else retarget.run(cfg, out, seed=seed, jobs=jobs))["dataset"] for stage, cfg in data_configs(row, preset)]
+    return [r["dataset"] for r in pipeline.run(data_steps(row, preset), out, seed=seed, jobs=jobs).values()]
 
 
 def train_config(row: Row, preset: str):
@@ -155,16 +161,27 @@ def train_config(row: Row, preset: str):
     return override(cfg.replace(model=mcfg), {"model": model, **row.train})
 
 
+def steps(row: Row, preset: str) -> list:
+    """The row as a recipe (:mod:`ntp_lite.pipeline`): its data, its training at its own training seed
+    (``Row.seed``), and one evaluation per scenario of the student it trains."""
+    from ntp_lite import evaluate
+    from ntp_lite.pipeline import Result, Step
+
+    ecfg = for_preset(evaluate.EvalConfig, preset)
+    data = data_steps(row, preset)
+    train = Step("train", "train", train_config(row, preset),
+                 {"data": [Result(d.key, "dataset") for d in data], "progress": False}, seed=row.seed)
+    return [*data, train, *(Step(sc, "evaluate", ecfg, {"policy": Result("train", "checkpoint"), "scenario": sc})
+                            for sc in row.scenarios)]
+
+
 def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
-    """Data -> training -> evaluation of one row; every step cached by its stage."""
-    from ntp_lite import evaluate, train
+    """Data -> training -> evaluation of one row (:func:`steps`); every step cached by its stage."""
+    from ntp_lite import pipeline
 
     t0 = time.perf_counter()
-    data = datasets(row, preset, seed, out, jobs)
-    tr = train.run(train_config(row, preset), out, seed=row.seed, data=data, progress=False)
-    ecfg = for_preset(evaluate.EvalConfig, preset)
-    evals = {sc: evaluate.run(ecfg, out, seed=seed, jobs=jobs, policy=tr["checkpoint"], scenario=sc)
-             for sc in row.scenarios}
+    res = pipeline.run(steps(row, preset), out, seed=seed, jobs=jobs)
+    tr, evals = res["train"], {sc: res[sc] for sc in row.scenarios}
     return {"row": row.name, "model": row.model, "train": row.train, "sources": list(row.sources),
             "data_scale": row.data_scale, "training_seed": row.seed, "checkpoint": tr["checkpoint"],
             "n_params": tr["n_params"], "val_prediction_error": tr["val_prediction_error"],

@@ -11,7 +11,7 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     report = reproduce.reproduce("tiny", 0, tmp_path / "run")
     results = json.loads((tmp_path / "run" / "results.json").read_text())
-    assert set(results) == {key for key, _ in reproduce._plan("tiny", 0, tmp_path)}
+    assert set(results) == {step.key for step in reproduce.plan("tiny")}
     assert results["robot"]["nu"] == 20
     assert results["teacher_rollouts"]["falls"] == 0
     assert results["train"]["steps"] > 0 and results["train"]["val_prediction_error"] > 0
