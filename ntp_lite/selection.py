@@ -43,7 +43,7 @@ from ntp_lite.config import (
     stage_dir,
     write_config_json,
 )
-from ntp_lite.evaluate import EvalConfig
+from ntp_lite.evaluate import CommandFeedback, EvalConfig
 
 VALIDATION_SEED = 1_000_000  # validation commands: the protocol's distribution, seed VALIDATION_SEED + run seed
 
@@ -53,10 +53,16 @@ class SelectConfig(Presets):
     episodes: int = param(100, ge=1, integer=True)  # validation episodes per candidate
     max_fall_rate: float = param(0.02, ge=0, le=1)  # candidates falling more often are chosen only if all do
     eval: EvalConfig = field(default_factory=EvalConfig.default)  # episode length, command ranges, batching
+    # the candidates evaluated inside the command-feedback loop (``evaluate --command-feedback``; None: alone), for
+    # weights that will walk inside it: the loop changes which weights fall least and track best
+    feedback: CommandFeedback | None = field(default=None, metadata={"added": True})
 
     def _cross_checks(self) -> None:
         if not isinstance(self.eval, EvalConfig):
             raise ConfigError(f"SelectConfig.eval: expected an EvalConfig, got {type(self.eval).__name__}")
+        if self.feedback is not None and not isinstance(self.feedback, CommandFeedback):
+            raise ConfigError(f"SelectConfig.feedback: expected a CommandFeedback or None, got "
+                              f"{type(self.feedback).__name__}")
 
     @classmethod
     def tiny(cls) -> SelectConfig:
@@ -100,7 +106,7 @@ def select(checkpoints, cfg: SelectConfig | None = None, out: str | Path = "runs
     rows = []
     for ck in candidates(checkpoints):
         step = load_checkpoint(ck)[2].get("step")  # a corrupt file fails here, naming it
-        m = evaluate.run(vcfg, out, seed=vseed, jobs=jobs, policy=ck)
+        m = evaluate.run(vcfg, out, seed=vseed, jobs=jobs, policy=ck, feedback=cfg.feedback)
         rows.append({"checkpoint": str(ck), "step": step, "tracking_error_mean": m["tracking_error_mean"],
                      "tracking_error_ci95": m["tracking_error_ci95"], "falls": m["falls"],
                      "episodes": m["episodes"]})
@@ -136,6 +142,9 @@ def add_cli_arguments(parser) -> None:
                              "ones; keep them with TrainConfig.keep_checkpoints)")
     parser.add_argument("--episodes", type=int, default=None,
                         help="validation episodes per candidate (default: the preset's, 100)")
+    parser.add_argument("--command-feedback", action="store_true",
+                        help="evaluate the candidates inside the command-feedback loop (its defaults; a departure "
+                             "from the paper, as in `evaluate --command-feedback`)")
     add_set_flag(parser)
 
 
@@ -146,7 +155,10 @@ CONFIG_FLAGS = {"episodes": "episodes"}
 def config_from_args(args) -> SelectConfig:
     if args.episodes is not None and args.episodes < 1:
         raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
-    return cli_config(for_preset(SelectConfig, args.preset), args, CONFIG_FLAGS)
+    cfg = for_preset(SelectConfig, args.preset)
+    if args.command_feedback:
+        cfg = dataclasses.replace(cfg, feedback=CommandFeedback())
+    return cli_config(cfg, args, CONFIG_FLAGS)
 
 
 def run_cli(args) -> dict:

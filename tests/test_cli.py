@@ -75,7 +75,7 @@ STAGE_FLAGS = {
     "retarget": ("ntp_lite.retarget.stage", [], {"path", "jobs", "trust_pickle"}),
     "train": ("ntp_lite.train", ["--data", "d", "--layout", "separate"],
               {"data", "resume", "stop_after", "size", "dagger_rounds", "dagger_episodes", "jobs"}),
-    "select": ("ntp_lite.selection", ["--checkpoints", "c"], {"checkpoints", "jobs"}),
+    "select": ("ntp_lite.selection", ["--checkpoints", "c"], {"checkpoints", "jobs", "command_feedback"}),
 }
 COMMON = {"help", "preset", "seed", "out", "set"}
 

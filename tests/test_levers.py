@@ -68,3 +68,25 @@ def test_feedback_of_reads_the_loop_and_its_envelope_from_a_spec():
                                    "envelope": {"lo": [-9, -9, -9], "hi": [9, 9, 9], "yaw_limit_fast": 9}}})
     assert (v1.start_s, v1.ramp_s, v1.envelope.lo, v1.envelope.yaw_limit_fast) == (0, 0, (-9, -9, -9), 9)
     assert v1.envelope.std == CommandFeedback().envelope.std  # the fields not given keep their defaults
+
+
+def test_a_row_can_protocol_the_weights_selection_chooses_in_its_loop(tmp_path, monkeypatch):
+    from ntp_lite.benchmarks import student_lever
+    from ntp_lite.config import ConfigError
+    from ntp_lite.evaluate import EvalConfig
+    from ntp_lite.rollouts import RolloutConfig
+    from ntp_lite.selection import SelectConfig
+    from ntp_lite.train import TrainConfig
+
+    for cls in (RolloutConfig, TrainConfig, EvalConfig, SelectConfig):  # the tiny preset in place of the default
+        monkeypatch.setattr(cls, "default", classmethod(lambda c: c.tiny()))
+    spec = {"episodes": 3, "eval_episodes": 2, "train": {"keep_checkpoints": 1}, "feedback": {},
+            "select": {"episodes": 2}}
+    row = student_lever.run(spec, tmp_path, jobs=1)
+    sel = row["selection"]
+    assert [c["step"] for c in sel["candidates"]] == [30, 60] and sel["validation_episodes"] == 2
+    chosen = next(c for c in sel["candidates"] if c["step"] == sel["step"])
+    assert row["checkpoint"] == chosen["checkpoint"] and row["episodes"] == 2
+    with pytest.raises(ConfigError, match='spec "select": needs "train": {"keep_checkpoints": N}'):
+        student_lever.run({**spec, "train": {}}, tmp_path / "bad", jobs=1)
+    assert not (tmp_path / "bad").exists()

@@ -55,7 +55,8 @@ def test_selection_evaluates_each_candidate_on_validation_commands_and_keeps_the
 def test_the_best_tracker_within_the_fall_limit_wins_else_the_fewest_falls(run_dir, tmp_path, monkeypatch):
     numbers = {}  # file name -> (tracking error, falls) out of 100 episodes
 
-    def fake_run(cfg, out, *, seed, jobs, policy):
+    def fake_run(cfg, out, *, seed, jobs, policy, feedback):
+        assert feedback is None  # alone unless the config asks for the loop
         err, falls = numbers[Path(policy).name]
         return {"tracking_error_mean": err, "tracking_error_ci95": [0, 1], "falls": falls, "episodes": 100}
 
@@ -70,6 +71,24 @@ def test_the_best_tracker_within_the_fall_limit_wins_else_the_fewest_falls(run_d
     assert chosen((0.64, 0), (0.41, 10)) == 30  # falls beyond the limit lose to a worse tracker that does not fall
     assert chosen((0.3, 9), (0.9, 5)) == 60  # none within the limit: the fewest falls
     assert chosen((0.3, 5), (0.9, 5)) == 30
+
+
+def test_selection_inside_the_command_feedback_loop(run_dir, tmp_path):
+    from ntp_lite.config import config_hash, to_dict
+
+    alone = selection.SelectConfig.tiny()
+    looped = dataclasses.replace(alone, feedback=evaluate.CommandFeedback())
+    assert "feedback" not in to_dict(alone) and config_hash(looped) != config_hash(alone)  # old hashes stay valid
+    r = selection.run(looped, tmp_path / "out", seed=0, checkpoints=[run_dir])
+    for c in r["candidates"]:  # each number is that checkpoint's evaluation inside the loop
+        m = evaluate.run(looped.validation(), tmp_path / "out", seed=selection.VALIDATION_SEED, policy=c["checkpoint"],
+                         feedback=looped.feedback)
+        assert m["reused"] and m["tracking_error_mean"] == c["tracking_error_mean"]
+        assert m["command_feedback"] == to_dict(looped.feedback)
+    args = cli.build_parser().parse_args(["select", "--checkpoints", str(run_dir), "--command-feedback"])
+    assert selection.config_from_args(args).feedback == evaluate.CommandFeedback()
+    with pytest.raises(ConfigError, match="SelectConfig.feedback: expected a CommandFeedback or None"):
+        dataclasses.replace(alone, feedback={"gain_yaw": 1.0})
 
 
 def test_bad_input_names_the_flag_or_the_file(run_dir, tmp_path):

@@ -20,7 +20,11 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
 * ``feedback``: ``CommandFeedback`` overrides (``{}`` for its defaults; ``envelope`` as ``CommandRange`` overrides,
   e.g. ``{"start_s": 0, "ramp_s": 0, "envelope": {"lo": [-9, -9, -9], "hi": [9, 9, 9], "yaw_limit_fast": 9}}`` for
   a loop closed from the first tick with no envelope): the student is evaluated inside the command
-  feedback loop (``ntp_lite.evaluate.FeedbackPolicy``, departs from the paper); the training is the same as without.
+  feedback loop (``ntp_lite.evaluate.FeedbackPolicy``, departs from the paper); the training is the same as without;
+* ``select``: ``SelectConfig`` overrides (``{}`` for its defaults: 100 validation episodes): the protocol evaluates
+  the weights closed-loop checkpoint selection (``ntp_lite.selection``) chooses among the run's kept ones
+  (``"train": {"keep_checkpoints": N}``) and its final ones, each candidate evaluated inside the row's loop when it
+  has ``feedback``.
 
 Data and checkpoints are cached under ``--out`` (a rerun resumes; the data is shared by every row with the same data
 spec, each training config gets its own ``train-<hash>`` folder, ``eval-<hash>.npz`` and ``row-<hash>.json``), and the
@@ -40,12 +44,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import atomic_write_text, config_hash, override
+from ntp_lite.config import ConfigError, atomic_write_text, config_hash, override
 from ntp_lite.dagger import DaggerConfig
 from ntp_lite.dagger import run as dagger_run
 from ntp_lite.dataset import open_dataset
 from ntp_lite.evaluate import CommandFeedback, EvalConfig, StudentFactory, evaluate
 from ntp_lite.rollouts import RolloutConfig, rollout
+from ntp_lite.selection import SelectConfig, select
 from ntp_lite.train import TrainConfig, train
 
 
@@ -68,6 +73,8 @@ def configs(spec: dict) -> tuple[RolloutConfig, TrainConfig, EvalConfig, Command
 def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     t0 = time.perf_counter()
     cfg, tcfg, ecfg, feedback = configs(spec)
+    if "select" in spec and not tcfg.keep_checkpoints:  # before any work
+        raise ConfigError('spec "select": needs "train": {"keep_checkpoints": N} (N >= 1): the candidates')
     data = rollout(cfg, out / "data", seed=spec.get("seed", 0), jobs=jobs, progress=False)
     rounds = []
     # one folder per training config and DAgger spec, so rows that share data (e.g. training seeds) never overwrite
@@ -79,14 +86,23 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
         tr, rounds = dagger_run(tcfg, [open_dataset(out / "data")], out / f"dagger-{run_id}", dcfg, jobs=jobs)
     else:
         tr = train(tcfg, [open_dataset(out / "data")], out / f"train-{run_id}", progress=False)
+    checkpoint, selected = tr.checkpoint, None
+    if "select" in spec:
+        scfg = dataclasses.replace(override(SelectConfig.default(), spec["select"]), feedback=feedback)
+        selected = select([tr.workdir], scfg, out / "select", jobs=jobs)
+        checkpoint = selected["checkpoint"]
+        run_id += f"-select-{config_hash(scfg)}"
     if feedback is not None:
         run_id += f"-feedback-{config_hash(feedback)}"
-    res = evaluate(StudentFactory(tr.checkpoint, feedback=feedback), ecfg, seed=0, jobs=jobs)
+    res = evaluate(StudentFactory(checkpoint, feedback=feedback), ecfg, seed=0, jobs=jobs)
     np.savez(out / f"eval-{run_id}.npz", commands=res.commands, errors=res.errors, fell=res.fell,
              fall_time=res.fall_time)
     alive = ~res.fell
     row = {"spec": spec, "data_falls": data["falls"], "data_kept": data["kept"],
-            "val_prediction_error": tr.val_prediction_error, "checkpoint": tr.checkpoint,
+            "val_prediction_error": tr.val_prediction_error, "checkpoint": checkpoint,
+            **({} if selected is None else {"selection": {
+                k: selected[k] for k in ("step", "validation_seed", "validation_episodes", "validation_falls",
+                                         "validation_tracking_error", "candidates")}}),
             **res.summary(ecfg.bootstrap, 0),
             "tracking_error_survivors": float(res.errors[alive].mean()) if alive.any() else None,
             "dagger_rounds": rounds,
