@@ -177,7 +177,9 @@ def test_clean_walk_quality(walk_result):
     assert m["legs_keypoint_error_cm"] <= 2.0
     assert m["limit_violations"] == 0
     assert m["integration_residual_max"] < 1e-4
-    assert m["penetration_max_cm"] < 1.0 and m["foot_slide_cm_per_step"] < 3.0
+    # the kit's contact targets: a stance foot slides <= 1 cm per stance, no sole corner > 5 mm below the floor (the
+    # contact weights of before, 200 and 100, slid this clip's stance feet 2.7 cm per stance)
+    assert m["penetration_max_cm"] < 0.5 and m["foot_slide_cm_per_step"] < 1.0
     assert m["cost_history"][-1] < m["cost_history"][0]
 
 

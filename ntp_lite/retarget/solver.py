@@ -65,8 +65,11 @@ class RetargetConfig(Presets):
     w_foot_flat: float = 20.0
     w_foot_swing: float = 1.0
     w_stance_height: float = 20.0
-    w_slip: float = 200.0
-    w_penetration: float = 100.0
+    # the stance contact terms are hard in effect: the slip rows charge the foot's frame-to-frame motion, so a slide D
+    # spread over n frames costs only w_slip·D²/n, and a weight near the point weights (the kit's first, 200 and 100)
+    # let the solver slide the stance foot at toe-off and sink it rather than miss a hip or ankle target
+    w_slip: float = 2e5
+    w_penetration: float = 1e5
     lam_q: float = 0.02
     lam_v: float = 0.01
     lam_a: float = 1e-5
