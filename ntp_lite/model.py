@@ -9,6 +9,7 @@ missing (action-free data, or the first step of an episode) the learned mask tok
            separate: two tokens per step  h0_{2t} = W_o o_t + p_{2t},  h0_{2t+1} = W_a ā_t + p_{2t+1}
     blocks pre-LayerNorm, causal multi-head self-attention + ReLU MLP            (paper eqs. 6-8)
     output a linear projection to m + n values per token                         (paper eqs. 9-11)
+           (or, opt-in, to m + n distributions over bins: ``ModelConfig.head = "binned"``)
 
 Which output predicts what is the business of :mod:`ntp_lite.tokens`; the model just maps tokens to predictions,
 and its loss is the masked mean squared error of paper eq. 3.
@@ -39,6 +40,7 @@ from ntp_lite.layout import ACTION_DIM, OBS_DIM  # m, n
 TOKEN_LAYOUTS = ("concat", "separate")
 ALIGNMENTS = ("aligned", "nonaligned")
 LOSSES = ("state_action", "action_only")
+HEADS = ("regression", "binned")
 #: the paper's three model sizes (§5, "Model size"): name -> (d_model, n_head, n_layer)
 SIZES: dict[str, tuple[int, int, int]] = {"small": (144, 3, 4), "medium": (192, 4, 4), "large": (384, 12, 6)}
 PAPER_PARAMS = {"small": "1M", "medium": "2M", "large": "8M"}
@@ -69,6 +71,13 @@ class ModelConfig(Presets):
     # "state_action" (paper) or "action_only" (behaviour cloning baseline)
     loss: str = param("state_action", choices=LOSSES)
     bn_momentum: float = param(0.1, gt=0, le=1)  # input BatchNorm running-statistics momentum
+    # the output: "regression" (paper eqs. 9-11, squared error) or "binned", the alternative the paper names and does
+    # not try: each predicted value a distribution over ``bins`` bins spread evenly over ±``bin_range`` (normalised
+    # units: targets are z-scored), trained by cross-entropy against the target's two neighbouring bins ("two-hot",
+    # so the expected value recovers the target exactly) and read out as that expected value
+    head: str = param("regression", choices=HEADS, added=True)
+    bins: int = param(51, ge=2, integer=True, added=True)
+    bin_range: float = param(4.0, gt=0, added=True)
 
     def _cross_checks(self) -> None:
         if self.d_model % self.n_head:
@@ -117,6 +126,11 @@ class ModelConfig(Presets):
     @property
     def token_dim(self) -> int:
         return self.obs_dim + self.action_dim
+
+    @property
+    def head_width(self) -> int:
+        """Outputs per value: 1 (regression) or ``bins`` logits (binned)."""
+        return self.bins if self.head == "binned" else 1
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -247,7 +261,7 @@ class NTPTransformer(nn.Module):
         self.pos_emb = nn.Embedding(cfg.n_positions, d)
         self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
         self.ln_f = nn.LayerNorm(d)
-        self.head = nn.Linear(d, m + n)  # W_hat in R^{(m+n) x d} (paper eq. 9)
+        self.head = nn.Linear(d, (m + n) * cfg.head_width)  # W_hat in R^{(m+n) x d} (paper eq. 9)
         self.apply(self._init_weights)
 
     @staticmethod
@@ -314,12 +328,14 @@ class NTPTransformer(nn.Module):
                 self.head.bias.detach().clone())
 
     def run_blocks(self, x: torch.Tensor, attend: torch.Tensor | None = None, cache: KVCache | None = None, *,
-                   causal: bool = False, last_only: bool = False, weights: tuple | None = None) -> torch.Tensor:
-        """Tokens with positions x (B, T, d) -> outputs (B, T, m+n), or (B, 1, m+n) with ``last_only``.
+                   causal: bool = False, last_only: bool = False, weights: tuple | None = None,
+                   logits: bool = False) -> torch.Tensor:
+        """Tokens with positions x (B, T, d) -> predictions (B, T, m+n), or (B, 1, m+n) with ``last_only``.
 
         ``attend``/``causal``: see :func:`block`. ``cache``: append the T tokens' keys/values at
         ``cache.length`` (the caller advances the length). ``weights``: :meth:`inference_weights` (else the
-        parameters themselves, for training)."""
+        parameters themselves, for training). ``logits``: a binned head's raw outputs (B, T, m+n, bins) instead of
+        its expected values (a regression head has none: its outputs are the predictions)."""
         B, T, d = x.shape
         if weights is None:
             weights = (tuple(b.weights() for b in self.blocks), self.ln_f.weight, self.ln_f.bias,
@@ -334,21 +350,41 @@ class NTPTransformer(nn.Module):
             kv = None if cache is None else (cache.k[i], cache.v[i], cache.length)
             h = block(h, w, B, T, self.cfg.n_head, attend, causal, kv, last_only and i == last, p)
         T = 1 if last_only else T
-        return torch.addmm(head_b, F.layer_norm(h, (d,), lnw, lnb), head_w).view(B, T, -1)
+        out = torch.addmm(head_b, F.layer_norm(h, (d,), lnw, lnb), head_w).view(B, T, -1)
+        if self.cfg.head == "regression":
+            return out
+        out = out.view(B, T, self.cfg.token_dim, self.cfg.bins)
+        return out if logits else torch.softmax(out, dim=-1) @ self.bin_centres().to(out.dtype)
 
-    def forward(self, obs, prev_action, prev_has, valid=None, targets=None, loss_mask=None):
+    def bin_centres(self) -> torch.Tensor:
+        """The binned head's bin centres (bins,), evenly over ±``bin_range`` (normalised units)."""
+        r = self.cfg.bin_range
+        return torch.linspace(-r, r, self.cfg.bins, device=self.head.weight.device)
+
+    def loss_terms(self, obs, prev_action, prev_has, valid, targets, loss_mask) -> tuple[torch.Tensor, torch.Tensor]:
+        """(predictions, per-element loss) for training: the squared error (regression; :func:`masked_sq`) or the
+        cross-entropy against the two-hot target (binned; :func:`masked_two_hot_ce`), zero where not masked."""
+        if self.cfg.head == "regression":
+            pred, _ = self(obs, prev_action, prev_has, valid)
+            return pred, masked_sq(pred, targets, loss_mask)
+        logits = self(obs, prev_action, prev_has, valid, logits=True)[0]
+        pred = torch.softmax(logits, dim=-1) @ self.bin_centres().to(logits.dtype)
+        return pred, masked_two_hot_ce(logits, targets, loss_mask, self.cfg.bin_range)
+
+    def forward(self, obs, prev_action, prev_has, valid=None, targets=None, loss_mask=None, logits: bool = False):
         """obs (B, T, m), prev_action (B, T, n), prev_has (B, T) bool, valid (B, T) bool (None = all valid)
-        -> pred (B, L, m+n), and the masked MSE against ``targets`` (B, L, m+n) when given (else None)."""
+        -> pred (B, L, m+n), and the masked MSE against ``targets`` (B, L, m+n) when given (else None).
+        ``logits``: a binned head's raw outputs (B, L, m+n, bins) in place of pred (see :meth:`run_blocks`)."""
         self.check_inputs(obs, prev_action)
         if valid is None:  # no padding: plain causal attention, positions 0..L-1
             valid = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
             x, token_valid = self.embed(obs, prev_action, prev_has, valid)
-            pred = self.run_blocks(x + self.pos_emb.weight[:x.shape[1]], causal=True)
+            pred = self.run_blocks(x + self.pos_emb.weight[:x.shape[1]], causal=True, logits=logits)
         else:
             x, token_valid = self.embed(obs, prev_action, prev_has, valid)
             x = x + self.pos_emb(self.positions(token_valid))
-            pred = self.run_blocks(x, self.attend_mask(token_valid))
-        loss = None if targets is None else masked_mse(pred, targets, loss_mask)
+            pred = self.run_blocks(x, self.attend_mask(token_valid), logits=logits)
+        loss = None if targets is None or logits else masked_mse(pred, targets, loss_mask)
         return pred, loss
 
 
@@ -376,6 +412,23 @@ def masked_sq(pred: torch.Tensor, targets: torch.Tensor, loss_mask: torch.Tensor
     return torch.where(loss_mask.bool(), pred - targets, zero).pow(2)
 
 
+def masked_two_hot_ce(logits: torch.Tensor, targets: torch.Tensor, loss_mask: torch.Tensor,
+                      bin_range: float) -> torch.Tensor:
+    """Cross-entropy of ``logits`` (..., bins) against the two-hot encoding of ``targets`` (...), clipped to
+    ±``bin_range``: the target's weight split between its two neighbouring bins in proportion to its distance to
+    each, so the expected bin centre is the target. Zero where the mask is false (selected away, as
+    :func:`masked_sq`)."""
+    bins = logits.shape[-1]
+    mask = loss_mask.bool()
+    u = (torch.where(mask, targets, 0.0).clamp(-bin_range, bin_range) + bin_range) / (2 * bin_range) * (bins - 1)
+    lo = u.floor().clamp(max=bins - 2)
+    w_hi = (u - lo).unsqueeze(-1)
+    logp = torch.log_softmax(logits, dim=-1)
+    lo = lo.long().unsqueeze(-1)
+    ce = -((1 - w_hi) * logp.gather(-1, lo) + w_hi * logp.gather(-1, lo + 1)).squeeze(-1)
+    return torch.where(mask, ce, torch.zeros((), dtype=ce.dtype, device=ce.device))
+
+
 def masked_mse(pred: torch.Tensor, targets: torch.Tensor, loss_mask: torch.Tensor | None) -> torch.Tensor:
     """Paper eq. 3 with masking: mean of (pred - target)^2 over the elements whose mask is 1 (:func:`masked_sq`)."""
     if loss_mask is None:
@@ -401,7 +454,7 @@ def flops_per_token(cfg: ModelConfig) -> float:
     """Approximate forward FLOPs per token (2 per multiply-add): matmuls plus attention over the full context."""
     d, L = cfg.d_model, cfg.n_layer
     per_layer = 2 * (3 * d * d + d * d + 2 * cfg.mlp_ratio * d * d) + 2 * 2 * cfg.n_positions * d
-    return float(L * per_layer + 2 * d * (cfg.token_dim + cfg.token_dim))
+    return float(L * per_layer + 2 * d * (cfg.token_dim + cfg.token_dim * cfg.head_width))
 
 
 if __name__ == "__main__":  # python -m ntp_lite.model: the size presets and their parameter counts

@@ -17,7 +17,8 @@ shipped row instead of training it again, so a study longer than one sitting fin
 Rows, as in the paper (§Experiments):
 
 * ``ablations``: concatenated vs separate tokens; aligned vs non-aligned prediction; joint vs staged training;
-  state-action vs action-only loss (each against ``baseline``: concat, aligned, joint, state-action);
+  state-action vs action-only loss; continuous vs discretised (binned) predictions with a cross-entropy loss, which
+  the paper names and does not try (each against ``baseline``: concat, aligned, joint, state-action, regression);
 * ``scaling``: training trajectories (¼, ½, 1 and 2 × the preset's teacher episodes), context 16 / 32 / 48, model
   small / medium / large (paper 1M / 2M / 8M; in the tiny preset width 16 / 32 / 64);
 * ``action_free``: complete (teacher) episodes only vs complete + observation-only (model-based, synthetic gait
@@ -26,8 +27,6 @@ Rows, as in the paper (§Experiments):
 * ``correlation``: every model of the others (rows that resolve to the same model count once), tracking error vs
   held-out prediction error, Pearson r with a bootstrap 95 % CI over the models (paper: r = 0.87 over 14 models;
   the action-only model has no state prediction, hence no prediction error, as in the paper).
-
-Not built: discretised (binned) tokens with a cross-entropy loss, which the paper names but does not try.
 """
 
 from __future__ import annotations
@@ -70,7 +69,8 @@ def _rows() -> dict[str, list[Row]]:
                       r(BASELINE, name="non-aligned prediction",
                         model={"token_layout": "separate", "alignment": "nonaligned"}),
                       r(BASELINE, name="staged training", train={"staged": True}),
-                      r(BASELINE, name="action-only loss", model={"loss": "action_only"})],
+                      r(BASELINE, name="action-only loss", model={"loss": "action_only"}),
+                      r(BASELINE, name="binned predictions", model={"head": "binned"})],
         "scaling": [*(r(BASELINE, name=f"data ×{s:g}", data_scale=s) for s in (0.25, 0.5, 1.0, 2.0)),
                     *(r(BASELINE, name=f"context {k}", model={"context": k}) for k in (16, 32, 48)),
                     *(r(BASELINE, name=f"model {s}", model={"size": s}) for s in ("small", "medium", "large"))],
@@ -88,7 +88,7 @@ STUDIES = (*_rows(), "correlation")
 PAPER_ABLATIONS = {"baseline": "concat 0.310 / 0.88 · joint 0.310 / 0.88 · state-action 0.305 / 0.97",
                    "separate tokens": "separate 0.299 / 0.98 · aligned 0.299 / 0.98",
                    "non-aligned prediction": "0.338 / 1.05", "staged training": "0.311 / —",
-                   "action-only loss": "0.335 / —"}
+                   "action-only loss": "0.335 / —", "binned predictions": "not tried (named as an alternative)"}
 TINY_WIDTHS = {"small": 16, "medium": 32, "large": 64}  # the tiny preset's stand-ins for the paper's sizes
 TINY_TEACHER_EPISODES = 4  # the tiny preset's teacher episodes at data scale 1 (its rollouts have 2)
 

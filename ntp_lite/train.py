@@ -51,7 +51,7 @@ from ntp_lite.config import (
     write_config_json,
 )
 from ntp_lite.layout import mirror_action, mirror_obs
-from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse, masked_sq
+from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -418,9 +418,10 @@ def train_step(model: NTPTransformer, opt: torch.optim.Optimizer, batch: Batch, 
     """One optimizer step on ``batch`` (this process's slice of the global batch) -> the global batch's loss.
 
     The loss is the masked mean of paper eq. 3 over the whole global batch, whatever the process count: the
-    squared errors are summed here and divided by the all-reduced count; gradients are all-reduced (summed)."""
-    pred, _ = model(*batch.inputs())
-    sq = masked_sq(pred, batch.targets, batch.loss_mask).sum()
+    squared errors (a binned head's cross-entropies) are summed here and divided by the all-reduced count;
+    gradients are all-reduced (summed)."""
+    _, terms = model.loss_terms(*batch.inputs(), batch.targets, batch.loss_mask)
+    sq = terms.sum()
     count = _all_reduce(batch.loss_mask.sum().to(torch.float32), world).clamp_min(1)
     loss = sq / count
     opt.zero_grad(set_to_none=True)

@@ -243,3 +243,58 @@ def test_model_card_shipped_block_matches_the_shipped_weights():
     policy = StudentPolicy.pretrained()
     policy.reset(1)
     assert policy.act(np.zeros((1, 49), np.float32)).shape == (1, 20)
+
+
+def test_the_binned_head_two_hot_targets_and_expected_values():
+    """The binned head (opt-in): the two-hot target's expected bin centre is the target; its cross-entropy is
+    lowest at logits that put the two-hot weights on those bins; masked elements cost nothing; the model reads out
+    expected values of the shapes a regression head gives; a regression config's hash is unchanged."""
+    from ntp_lite.model import masked_two_hot_ce
+
+    cfg = ModelConfig.tiny().replace(head="binned", bins=9, bin_range=2.0)
+    assert config_hash(ModelConfig.tiny()) == config_hash(ModelConfig.tiny().replace(head="regression"))
+    assert config_hash(cfg) != config_hash(ModelConfig.tiny())
+    centres = torch.linspace(-2.0, 2.0, 9)
+    targets = torch.tensor([[-2.0, -0.3, 0.0, 1.7, 2.0]])
+    mask = torch.ones_like(targets, dtype=torch.bool)
+    two_hot = torch.zeros(1, 5, 9)
+    for j, t in enumerate(targets[0]):
+        u = (t + 2.0) / 4.0 * 8
+        lo = min(int(u), 7)
+        two_hot[0, j, lo], two_hot[0, j, lo + 1] = 1 - (u - lo), u - lo
+    torch.testing.assert_close(two_hot @ centres, targets)
+    best = masked_two_hot_ce(torch.log(two_hot + 1e-9), targets, mask, 2.0)
+    worse = masked_two_hot_ce(torch.zeros(1, 5, 9), targets, mask, 2.0)
+    assert (best < worse).all()
+    none = masked_two_hot_ce(torch.full((1, 5, 9), float("nan")), targets * float("nan"), ~mask, 2.0)
+    assert torch.equal(none, torch.zeros(1, 5))
+    torch.manual_seed(0)
+    model = NTPTransformer(cfg).eval()
+    obs, act, has = _inputs(cfg)
+    pred, _ = model(obs, act, has)
+    logits, _ = model(obs, act, has, logits=True)
+    assert pred.shape == (3, cfg.context, cfg.token_dim) and logits.shape == (*pred.shape, 9)
+    torch.testing.assert_close(pred, torch.softmax(logits, -1) @ centres)
+    assert parameter_count(cfg) > parameter_count(ModelConfig.tiny())
+
+
+def test_a_binned_student_trains_and_acts(tmp_path):
+    from ntp_lite.dataset import write_dataset
+    from ntp_lite.policy import StudentPolicy
+    from ntp_lite.tokens import toy_gait_episodes
+    from ntp_lite.train import train
+
+    root = write_dataset(tmp_path / "toy", toy_gait_episodes(6, 60, seed=1), config={"generator": "toy"})
+    cfg = TrainConfig.tiny().replace(model=ModelConfig.tiny().replace(head="binned", bins=21), steps=40)
+    res = train(cfg, [root], tmp_path / "run", progress=False)
+    losses = np.loadtxt(res.log, delimiter=",", skiprows=1, usecols=3)
+    assert losses[-1] < losses[0] and res.val_prediction_error is not None
+    policy = StudentPolicy.from_checkpoint(res.checkpoint)
+    policy.reset(2)
+    obs = np.stack([e.obs[:5] for e in toy_gait_episodes(2, 60, seed=5)], axis=1)  # (5 steps, 2 streams, m)
+    actions = np.stack([policy.act(o) for o in obs])
+    assert actions.shape == (5, 2, cfg.model.action_dim) and np.isfinite(actions).all()
+    # the cached policy computes what the full forward pass on the same window computes (the policy's own check)
+    uncached = StudentPolicy.from_checkpoint(res.checkpoint, cache=False)
+    uncached.reset(2)
+    np.testing.assert_allclose(np.stack([uncached.act(o) for o in obs]), actions, atol=1e-4)

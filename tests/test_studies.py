@@ -13,7 +13,8 @@ from ntp_lite.config import ConfigError
 
 def test_study_rows_cover_the_paper():
     assert {r.name for r in studies.rows("ablations")} == {"baseline", "separate tokens", "non-aligned prediction",
-                                                            "staged training", "action-only loss"}
+                                                            "staged training", "action-only loss",
+                                                            "binned predictions"}
     scaling = studies.rows("scaling")
     assert len([r for r in scaling if r.name.startswith("data")]) >= 4
     assert {r.model.get("context") for r in scaling} >= {16, 32, 48}
@@ -65,7 +66,7 @@ def test_study_cli(tmp_path, capsys):
 def test_plan_runs_every_row_at_every_seed_once():
     ablations = studies.plan("ablations", (0, 1, 2))
     assert len(ablations) == 3 * len(studies.rows("ablations"))
-    assert [r.seed for r in ablations[:3]] == [0, 1, 2] and len({(r.name, r.seed) for r in ablations}) == 15
+    assert [r.seed for r in ablations[:3]] == [0, 1, 2] and len({(r.name, r.seed) for r in ablations}) == 18
     assert [r.seed for r in studies.plan("seeds")] == [0, 1, 2]  # None: each row at its own seed
     a, b = studies.plan("ablations", (0, 1))[:2]
     assert studies.row_hash(a, "tiny", 0) != studies.row_hash(b, "tiny", 0)  # the training seed is in the hash
