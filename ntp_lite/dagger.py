@@ -113,14 +113,15 @@ def run(cfg: TrainConfig, datasets, workdir: str | Path, dcfg: DaggerConfig | No
     return result, rows
 
 
-def run_stage(cfg: TrainConfig, dcfg: DaggerConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, data,
+def run_stage(cfg: TrainConfig, out: str | Path, *, dagger: DaggerConfig, seed: int = 0, jobs: int = 1, data,
               progress: bool | None = None) -> dict:
-    """The ``train`` stage with DAgger rounds: :func:`run` under ``out/train/dagger-<hash>``, the student rollouts
-    on ``jobs`` processes. Returns the CLI's metrics (the last round's training metrics and one row per round)."""
+    """The ``train`` stage with DAgger rounds (``dagger``): :func:`run` under ``out/train/dagger-<hash>``, the student
+    rollouts on ``jobs`` processes. Returns the CLI's metrics (the last round's training metrics and one row per
+    round)."""
     cfg = with_seed(cfg, seed)
     datasets = open_data(data)
-    workdir = stage_dir(out, "train", "dagger", cfg, dcfg, data_id(datasets), seed)
-    r, rounds = run(cfg, datasets, workdir, dcfg, seed=seed, jobs=jobs, progress=progress)
+    workdir = stage_dir(out, "train", "dagger", cfg, dagger, data_id(datasets), seed)
+    r, rounds = run(cfg, datasets, workdir, dagger, seed=seed, jobs=jobs, progress=progress)
     return {**r.to_dict(), "dagger_rounds": rounds}
 
 
@@ -146,4 +147,4 @@ def run_cli(args) -> dict:
     dcfg = for_preset(DaggerConfig, args.preset)
     dcfg = dataclasses.replace(dcfg, rounds=args.dagger_rounds,
                                episodes=args.dagger_episodes if args.dagger_episodes is not None else dcfg.episodes)
-    return run_stage(cfg, dcfg, args.out, seed=args.seed, jobs=args.jobs, data=args.data)
+    return run_stage(cfg, args.out, dagger=dcfg, seed=args.seed, jobs=args.jobs, data=args.data)

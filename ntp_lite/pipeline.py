@@ -20,9 +20,12 @@ from typing import Any
 
 from ntp_lite.config import ConfigError
 
-#: stage name -> the module whose ``run(cfg, out, *, seed, jobs, **inputs)`` is the stage (``python -m ntp_lite STAGE``)
-STAGES = {"robot": "ntp_lite.robot", "rollout": "ntp_lite.rollouts", "retarget": "ntp_lite.retarget.stage",
-          "train": "ntp_lite.train", "select": "ntp_lite.selection", "evaluate": "ntp_lite.evaluate"}
+#: stage name -> (module, function): the stage's ``run(cfg, out, *, seed, jobs, **inputs)``, which its command line
+#: (``python -m ntp_lite STAGE``) also calls; ``dagger`` is ``train --dagger-rounds N``
+STAGES = {"robot": ("ntp_lite.robot", "run"), "rollout": ("ntp_lite.rollouts", "run"),
+          "retarget": ("ntp_lite.retarget.stage", "run"), "train": ("ntp_lite.train", "run"),
+          "dagger": ("ntp_lite.dagger", "run_stage"), "select": ("ntp_lite.selection", "run"),
+          "evaluate": ("ntp_lite.evaluate", "run")}
 
 
 @dataclass(frozen=True)
@@ -35,7 +38,8 @@ class Result:
 
 @dataclass(frozen=True)
 class Step:
-    """One stage call: ``STAGES[stage].run(cfg, out, seed=seed, jobs=jobs, **inputs)``, its result kept as ``key``.
+    """One stage call: the ``STAGES[stage]`` function ``(cfg, out, seed=seed, jobs=jobs, **inputs)``, its result kept
+    as ``key``.
 
     ``inputs``: the stage's keyword inputs; a :class:`Result`, or a list of them, is replaced by the earlier result
     it names. ``seed``: None = the run's seed (a training row's own training seed is set here). ``out``: None = the
@@ -84,7 +88,8 @@ def run(steps: Sequence[Step], out: str | Path, *, seed: int = 0, jobs: int = 1,
     check(steps)
     results: dict[str, dict] = {}
     for st in steps:
-        stage_run = importlib.import_module(STAGES[st.stage]).run  # stages load torch / MuJoCo: imported when run
+        module, name = STAGES[st.stage]
+        stage_run = getattr(importlib.import_module(module), name)  # stages load torch / MuJoCo: imported when run
         inputs = {k: _resolve(v, results) for k, v in st.inputs.items()}
         t0 = time.perf_counter()
         res = stage_run(st.cfg, Path(st.out if st.out is not None else out), seed=seed if st.seed is None else st.seed,

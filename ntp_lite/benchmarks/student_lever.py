@@ -26,9 +26,10 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
   (``"train": {"keep_checkpoints": N}``) and its final ones, each candidate evaluated inside the row's loop when it
   has ``feedback``.
 
-Data and checkpoints are cached under ``--out`` (a rerun resumes; the data is shared by every row with the same data
-spec, each training config gets its own ``train-<hash>`` folder, ``eval-<hash>.npz`` and ``row-<hash>.json``), and the
-last stdout line is the row as one JSON object.
+A row is a recipe of pipeline steps (:func:`steps`; :mod:`ntp_lite.pipeline`): each stage caches its output under
+``--out`` in its own folder (``datasets/``, ``train/``, ``select/``, ``eval/``: rows that share data or a training
+reuse them, a rerun resumes), and the last stdout line is the row as one JSON object (its ``evaluation`` folder holds
+the protocol's ``episodes.csv`` and ``errors.npz``).
 
     .venv/bin/python -m ntp_lite.benchmarks.student_lever --out runs/levers/noise03 \\
         --spec '{"episodes": 600, "noise": [0, 0.01, 0.02, 0.03], "warmups": [0, 1]}'
@@ -44,14 +45,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, atomic_write_text, config_hash, override
+from ntp_lite.config import ConfigError, override
 from ntp_lite.dagger import DaggerConfig
-from ntp_lite.dagger import run as dagger_run
-from ntp_lite.dataset import open_dataset
-from ntp_lite.evaluate import CommandFeedback, EvalConfig, StudentFactory, evaluate
-from ntp_lite.rollouts import RolloutConfig, rollout
-from ntp_lite.selection import SelectConfig, select
-from ntp_lite.train import TrainConfig, train
+from ntp_lite.evaluate import CommandFeedback, EvalConfig
+from ntp_lite.rollouts import RolloutConfig
+from ntp_lite.selection import SelectConfig
+from ntp_lite.train import TrainConfig
 
 
 def configs(spec: dict) -> tuple[RolloutConfig, TrainConfig, EvalConfig, CommandFeedback | None]:
@@ -70,45 +69,58 @@ def configs(spec: dict) -> tuple[RolloutConfig, TrainConfig, EvalConfig, Command
     return cfg, tcfg, ecfg, feedback_of(spec)
 
 
-def run(spec: dict, out: Path, jobs: int = 2) -> dict:
-    t0 = time.perf_counter()
+def steps(spec: dict) -> list:
+    """The row as a recipe (:mod:`ntp_lite.pipeline`): the teacher's data at the spec's data seed, the training at its
+    training seed (or DAgger over it), closed-loop selection when asked, and the protocol at seed 0 (the paired
+    commands of ``evaluate --policy teacher``), inside the row's loop when it has one."""
+    from ntp_lite.pipeline import Result, Step
+
     cfg, tcfg, ecfg, feedback = configs(spec)
-    if "select" in spec and not tcfg.keep_checkpoints:  # before any work
+    if "select" in spec and not tcfg.keep_checkpoints:
         raise ConfigError('spec "select": needs "train": {"keep_checkpoints": N} (N >= 1): the candidates')
-    data = rollout(cfg, out / "data", seed=spec.get("seed", 0), jobs=jobs, progress=False)
-    rounds = []
-    # one folder per training config and DAgger spec, so rows that share data (e.g. training seeds) never overwrite
-    # each other's checkpoints or evaluations
-    run_id = config_hash(tcfg, spec.get("dagger"))
+    data = [Result("data", "dataset")]
+    out = [Step("data", "rollout", cfg, {"progress": False}, seed=spec.get("seed", 0))]
     if "dagger" in spec:
         dcfg = DaggerConfig(**spec["dagger"])
         dcfg = dataclasses.replace(dcfg, rollout=dataclasses.replace(dcfg.rollout, teacher=cfg.teacher))
-        tr, rounds = dagger_run(tcfg, [open_dataset(out / "data")], out / f"dagger-{run_id}", dcfg, jobs=jobs)
+        out.append(Step("train", "dagger", tcfg, {"dagger": dcfg, "data": data, "progress": False}, seed=tcfg.seed))
     else:
-        tr = train(tcfg, [open_dataset(out / "data")], out / f"train-{run_id}", progress=False)
-    checkpoint, selected = tr.checkpoint, None
+        out.append(Step("train", "train", tcfg, {"data": data, "progress": False}, seed=tcfg.seed))
+    student = Result("train", "checkpoint")
     if "select" in spec:
         scfg = dataclasses.replace(override(SelectConfig.default(), spec["select"]), feedback=feedback)
-        selected = select([tr.workdir], scfg, out / "select", jobs=jobs)
-        checkpoint = selected["checkpoint"]
-        run_id += f"-select-{config_hash(scfg)}"
-    if feedback is not None:
-        run_id += f"-feedback-{config_hash(feedback)}"
-    res = evaluate(StudentFactory(checkpoint, feedback=feedback), ecfg, seed=0, jobs=jobs)
-    np.savez(out / f"eval-{run_id}.npz", commands=res.commands, errors=res.errors, fell=res.fell,
-             fall_time=res.fall_time)
-    alive = ~res.fell
-    row = {"spec": spec, "data_falls": data["falls"], "data_kept": data["kept"],
-            "val_prediction_error": tr.val_prediction_error, "checkpoint": checkpoint,
-            **({} if selected is None else {"selection": {
-                k: selected[k] for k in ("step", "validation_seed", "validation_episodes", "validation_falls",
-                                         "validation_tracking_error", "candidates")}}),
-            **res.summary(ecfg.bootstrap, 0),
-            "tracking_error_survivors": float(res.errors[alive].mean()) if alive.any() else None,
-            "dagger_rounds": rounds,
-            "median_fall_time_s": float(np.nanmedian(res.fall_time)) if res.fell.any() else None,
-            "wall_s": round(time.perf_counter() - t0, 1)}
-    atomic_write_text(out / f"row-{run_id}.json", json.dumps(row, default=str) + "\n")
+        out.append(Step("select", "select", scfg, {"checkpoints": [Result("train", "workdir")]}, seed=0))
+        student = Result("select", "checkpoint")
+    out.append(Step("protocol", "evaluate", ecfg, {"policy": student, "feedback": feedback}, seed=0))
+    return out
+
+
+def run(spec: dict, out: Path, jobs: int = 2) -> dict:
+    """The row: :func:`steps` run under ``out`` (every stage cached in its folder), then its numbers."""
+    import pandas as pd
+
+    from ntp_lite import pipeline
+
+    t0 = time.perf_counter()
+    res = pipeline.run(steps(spec), out, jobs=jobs)
+    tr, ev, selected = res["train"], res["protocol"], res.get("select")
+    episodes = pd.read_csv(ev["table"])
+    fell = episodes["fell"].astype(bool).to_numpy()
+    metrics = {k: v for k, v in ev.items() if k in ("tracking_error_mean", "tracking_error_ci95", "fall_rate", "falls",
+                                                    "episodes", "achieved_vx_mean", "achieved_vy_mean",
+                                                    "achieved_yaw_rate_mean", "speed_response_slope",
+                                                    "speed_response_offset")}
+    row = {"spec": spec, "data_falls": res["data"]["falls"], "data_kept": res["data"]["kept"],
+           "val_prediction_error": tr["val_prediction_error"], "checkpoint": (selected or tr)["checkpoint"],
+           **({} if selected is None else {"selection": {
+               k: selected[k] for k in ("step", "validation_seed", "validation_episodes", "validation_falls",
+                                        "validation_tracking_error", "candidates")}}),
+           **metrics,
+           "tracking_error_survivors": float(episodes["tracking_error"][~fell].mean()) if (~fell).any() else None,
+           "dagger_rounds": tr.get("dagger_rounds", []),
+           "median_fall_time_s": float(episodes["fall_time"][fell].median()) if fell.any() else None,
+           "evaluation": str(Path(ev["table"]).parent),
+           "wall_s": round(time.perf_counter() - t0, 1)}
     return row
 
 
