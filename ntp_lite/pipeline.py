@@ -72,9 +72,8 @@ def check(steps: Sequence[Step]) -> None:
     for st in steps:
         if st.key in seen:
             raise ConfigError(f"Step.key: {st.key!r} is used twice")
-        refs = [v for v in st.inputs.values() for v in (v if isinstance(v, (list, tuple)) else [v])
-                if isinstance(v, Result)]
-        for ref in refs:
+        values = [x for v in st.inputs.values() for x in (v if isinstance(v, (list, tuple)) else [v])]
+        for ref in (x for x in values if isinstance(x, Result)):
             if ref.key not in seen:
                 raise ConfigError(f"Step {st.key!r}: input Result({ref.key!r}, {ref.name!r}) names a step that "
                                   f"has not run before it")
