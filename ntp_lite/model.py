@@ -354,22 +354,25 @@ class NTPTransformer(nn.Module):
         if self.cfg.head == "regression":
             return out
         out = out.view(B, T, self.cfg.token_dim, self.cfg.bins)
-        return out if logits else torch.softmax(out, dim=-1) @ self.bin_centres().to(out.dtype)
+        return out if logits else self.expected(out)
+
+    def expected(self, logits: torch.Tensor) -> torch.Tensor:
+        """A binned head's prediction: the expected bin centre under ``logits`` (..., bins) -> (...)."""
+        return torch.softmax(logits, dim=-1) @ self.bin_centres().to(logits.dtype)
 
     def bin_centres(self) -> torch.Tensor:
         """The binned head's bin centres (bins,), evenly over ±``bin_range`` (normalised units)."""
         r = self.cfg.bin_range
         return torch.linspace(-r, r, self.cfg.bins, device=self.head.weight.device)
 
-    def loss_terms(self, obs, prev_action, prev_has, valid, targets, loss_mask) -> tuple[torch.Tensor, torch.Tensor]:
-        """(predictions, per-element loss) for training: the squared error (regression; :func:`masked_sq`) or the
-        cross-entropy against the two-hot target (binned; :func:`masked_two_hot_ce`), zero where not masked."""
+    def loss_terms(self, obs, prev_action, prev_has, valid, targets, loss_mask) -> torch.Tensor:
+        """The per-element training loss: the squared error (regression; :func:`masked_sq`) or the cross-entropy
+        against the two-hot target (binned; :func:`masked_two_hot_ce`), zero where not masked."""
         if self.cfg.head == "regression":
             pred, _ = self(obs, prev_action, prev_has, valid)
-            return pred, masked_sq(pred, targets, loss_mask)
-        logits = self(obs, prev_action, prev_has, valid, logits=True)[0]
-        pred = torch.softmax(logits, dim=-1) @ self.bin_centres().to(logits.dtype)
-        return pred, masked_two_hot_ce(logits, targets, loss_mask, self.cfg.bin_range)
+            return masked_sq(pred, targets, loss_mask)
+        logits, _ = self(obs, prev_action, prev_has, valid, logits=True)
+        return masked_two_hot_ce(logits, targets, loss_mask, self.cfg.bin_range)
 
     def forward(self, obs, prev_action, prev_has, valid=None, targets=None, loss_mask=None, logits: bool = False):
         """obs (B, T, m), prev_action (B, T, n), prev_has (B, T) bool, valid (B, T) bool (None = all valid)

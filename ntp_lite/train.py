@@ -420,8 +420,7 @@ def train_step(model: NTPTransformer, opt: torch.optim.Optimizer, batch: Batch, 
     The loss is the masked mean of paper eq. 3 over the whole global batch, whatever the process count: the
     squared errors (a binned head's cross-entropies) are summed here and divided by the all-reduced count;
     gradients are all-reduced (summed)."""
-    _, terms = model.loss_terms(*batch.inputs(), batch.targets, batch.loss_mask)
-    sq = terms.sum()
+    sq = model.loss_terms(*batch.inputs(), batch.targets, batch.loss_mask).sum()
     count = _all_reduce(batch.loss_mask.sum().to(torch.float32), world).clamp_min(1)
     loss = sq / count
     opt.zero_grad(set_to_none=True)

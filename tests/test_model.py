@@ -275,6 +275,7 @@ def test_the_binned_head_two_hot_targets_and_expected_values():
     logits, _ = model(obs, act, has, logits=True)
     assert pred.shape == (3, cfg.context, cfg.token_dim) and logits.shape == (*pred.shape, 9)
     torch.testing.assert_close(pred, torch.softmax(logits, -1) @ centres)
+    torch.testing.assert_close(model.expected(logits), pred)
     assert parameter_count(cfg) > parameter_count(ModelConfig.tiny())
 
 
