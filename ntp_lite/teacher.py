@@ -163,8 +163,12 @@ class Teacher:
         return self.cmd
 
     def act(self, data: mujoco.MjData, command) -> tuple[np.ndarray, dict]:
-        """One 50 Hz tick. ``command`` = (vx [m/s], vy [m/s], yaw rate [rad/s]) in the heading frame."""
-        cfg, m = self.cfg, self.model
+        """One 50 Hz tick. ``command`` = (vx [m/s], vy [m/s], yaw rate [rad/s]) in the heading frame.
+
+        The steps of the module's docstring: the gait clock (1), the ALIP state, prediction and foothold (2-3), the
+        swing trajectory (4), the torso target and leg IK (5), the feed-forward torques folded into the targets and
+        the arms' counter-swing (6)."""
+        cfg = self.cfg
         if not self.started and (self.phase > 0 or np.any(np.asarray(command, float) != 0)):
             # the first tick that shows a command (the env's low-pass holds it at zero on the very first tick of a
             # start from rest) or, failing that, the second: the first step is hardly begun, so it may still change
@@ -172,11 +176,43 @@ class Teacher:
             if cfg.first_step == "inner" and float(np.asarray(command, float)[2]) > 0 and self.stance == 0:
                 self.stance, self.d0, self.prev_sw = 1, None, None  # right stance: the left foot steps first
         vx, vy, wz = self._slew(command)
-        T = cfg.step_period
-        t = float(data.time)
-        mujoco.mj_forward(m, data)  # fresh kinematics, CoM and momenta for the current state
+        mujoco.mj_forward(self.model, data)  # fresh kinematics, CoM and momenta for the current state
+        s = self._clock(data, vx, wz)
+        swing = 1 - self.stance
+        sigma = 1.0 if self.stance == 0 else -1.0
+        psi = float(yaw_of(data.qpos[3:7]))
+        Rh = rz(psi)
+        p_st = data.site_xpos[self.idx.foot_sites[self.stance]].copy()
+        p_sw = data.site_xpos[self.idx.foot_sites[swing]].copy()
+        (ux, uy), cop, ff = self._foothold(data, s, sigma, Rh, p_st, vx, vy)
+        p_sw_star, p_sw_cmd, R_sw_star = self._swing_target(s, Rh, p_st, p_sw, ux, uy, wz)
 
-        # --- 3.1 gait clock ----------------------------------------------------------------------------------------
+        # --- step 5: torso target and IK --------------------------------------------------------------------------
+        base = np.array([data.qpos[0], data.qpos[1], p_st[2] + cfg.torso_height])
+        base_quat = np.array([np.cos(self.psi_star / 2), 0.0, 0.0, np.sin(self.psi_star / 2)])
+        R_st = data.site_xmat[self.idx.foot_sites[self.stance]].reshape(3, 3).copy()
+        targets_pose = [None, None]
+        targets_pose[self.stance] = (p_st, R_st)
+        targets_pose[swing] = (p_sw_cmd, R_sw_star)
+        q_leg, ik_err = self._ik(data, base, base_quat, targets_pose)
+
+        tau = self._feedforward_torque(data, s, sigma, Rh, cop)
+        targets = self.q_nom.copy()
+        targets[0:12] = q_leg
+        targets = self._arm_swing(data, targets)
+        targets = targets + tau / self.kp
+        targets = np.minimum(np.maximum(targets, self.lo), self.hi)
+        info = {"phase": s, "stance": self.stance, "foothold": (ux, uy), "ik_error": ik_err,
+                "integrator": self.integ, "feedforward": ff,
+                "psi_star": self.psi_star, "swing_target": p_sw_star}
+        return targets, info
+
+    def _clock(self, data, vx: float, wz: float) -> float:
+        """Step 1, the gait clock: at a touchdown (the clock's end, or the swing foot on the floor after
+        ``touchdown_after``) the legs swap roles and the velocity integrator and the heading target ψ* advance by the
+        finished step. Returns the phase s ∈ [0, 1) of this tick."""
+        cfg = self.cfg
+        t = float(data.time)
         s = self.phase
         swing = 1 - self.stance
         if s >= 1.0 - 1e-9 or (s > cfg.touchdown_after and feet_on_floor(data, self.idx)[swing]):
@@ -193,28 +229,28 @@ class Teacher:
                 err = (self.psi_star - psi_td + np.pi) % (2 * np.pi) - np.pi
                 self.psi_star = psi_td + cfg.heading_memory * err
             self.psi_star += wz * t_step
-            self.stance, swing = swing, self.stance
+            self.stance = swing
             self.t0, s, self.d0 = t, 0.0, None
             self.phase = 0.0
             self.vx_samples = []
             self.steps_taken += 1
-        sigma = 1.0 if self.stance == 0 else -1.0
+        return s
 
-        # --- 3.2 state ----------------------------------------------------------------------------------------------
+    def _foothold(self, data, s: float, sigma: float, Rh, p_st, vx: float, vy: float):
+        """Steps 2-3, the ALIP state about the stance foot in the heading frame, its prediction at the end of the step
+        and the foothold that brings the next step's end-of-step momentum to the command's; advances the clock for
+        the next tick (hurried while the foothold is clipped). Returns ((ux, uy) clipped, the ankle strategy's
+        centre of pressure or None, the speed feed-forward)."""
+        cfg = self.cfg
+        T = cfg.step_period
         M, H = self.mass, cfg.alip_height
         w = np.sqrt(G / H)
         c = data.subtree_com[self.idx.torso].copy()
         cdot = data.subtree_linvel[self.idx.torso].copy()
-        p_st = data.site_xpos[self.idx.foot_sites[self.stance]].copy()
-        p_sw = data.site_xpos[self.idx.foot_sites[swing]].copy()
         L = data.subtree_angmom[self.idx.torso] + M * _cross(c - p_st, cdot)
-        psi = float(yaw_of(data.qpos[3:7]))
-        Rh = rz(psi)
         x, y = (Rh.T @ (c - p_st))[:2]
         Lx, Ly = (Rh.T @ L)[:2]
         self.vx_samples.append(float((Rh.T @ cdot)[0]))
-
-        # --- 3.3-3.4 ALIP prediction and foothold ----------------------------------------------------------------
         Tr = max(0.0, (1.0 - s) * T)
         Cr, Sr = np.cosh(w * Tr), np.sinh(w * Tr)
         MHw = M * H * w
@@ -244,30 +280,32 @@ class Teacher:
         if cfg.ankle_gain:
             cop_limit = np.array(cfg.ankle_cop_limit)
             cop = np.clip(cfg.ankle_gain * (wanted - (ux, uy)), -cop_limit, cop_limit)
+        return (ux, uy), cop, ff
 
-        # --- 3.6 swing trajectory ----------------------------------------------------------------------------------
+    def _swing_target(self, s: float, Rh, p_st, p_sw, ux: float, uy: float, wz: float):
+        """Step 4, the swing foot's target: from where it lifted off to the foothold on a cosine blend, with a sine
+        apex, its yaw at the heading target half a step ahead, and ``swing_feedback`` on last tick's tracking error.
+        Returns (the planned target, the commanded one, the foot's orientation)."""
+        cfg = self.cfg
         if self.d0 is None:
             self.d0 = (Rh.T @ (p_sw - p_st))[:2]
         beta = 0.5 * (1.0 - np.cos(np.pi * min(s / cfg.swing_land, 1.0)))
         d = (1.0 - beta) * self.d0 + beta * np.array([ux, uy])
         p_sw_star = p_st + Rh @ np.array([d[0], d[1], 0.0])
         p_sw_star[2] = p_st[2] + cfg.swing_apex * np.sin(np.pi * min(s, 1.0)) - 0.01 * s
-        R_sw_star = rz(self.psi_star + 0.5 * wz * T)
+        R_sw_star = rz(self.psi_star + 0.5 * wz * cfg.step_period)
         p_sw_cmd = p_sw_star.copy()
         if self.prev_sw is not None and s > 0:  # not on the tick the legs swap roles
             p_sw_cmd += cfg.swing_feedback * (self.prev_sw - p_sw)
         self.prev_sw = p_sw_star.copy()
+        return p_sw_star, p_sw_cmd, R_sw_star
 
-        # --- 3.8-3.9 torso target and IK ------------------------------------------------------------------------
-        base = np.array([data.qpos[0], data.qpos[1], p_st[2] + cfg.torso_height])
-        base_quat = np.array([np.cos(self.psi_star / 2), 0.0, 0.0, np.sin(self.psi_star / 2)])
-        R_st = data.site_xmat[self.idx.foot_sites[self.stance]].reshape(3, 3).copy()
-        targets_pose = [None, None]
-        targets_pose[self.stance] = (p_st, R_st)
-        targets_pose[swing] = (p_sw_cmd, R_sw_star)
-        q_leg, ik_err = self._ik(data, base, base_quat, targets_pose)
-
-        # --- 3.10 feed-forward folded into targets ---------------------------------------------------------------
+    def _feedforward_torque(self, data, s: float, sigma: float, Rh, cop) -> np.ndarray:
+        """Step 6, the torques the position servos cannot find by themselves, folded into the targets as τ / kp: the
+        knees' gravity load (moved from the swing to the stance knee over ``knee_ff_ramp``), stance hip-roll support,
+        the ankle strategy's moment (when on) and damping of the torso's rotation through the stance hip."""
+        cfg = self.cfg
+        swing = 1 - self.stance
         tau = np.zeros(ACTION_DIM)
         alpha = min(1.0, s / cfg.knee_ff_ramp)
         knee_g = [self._knee_gravity(data, k) for k in (0, 1)]
@@ -276,7 +314,7 @@ class Teacher:
         if s < cfg.knee_ff_ramp:
             tau[sw_off + 3] += (1.0 - alpha) * knee_g[swing]
         tau[st_off + 0] += -sigma * cfg.hip_roll_support * alpha
-        if cop is not None and np.any(cop):  # 3.10b ankle strategy: the moment that puts the ground reaction at the CoP
+        if cop is not None and np.any(cop):  # the ankle strategy: the moment that puts the ground reaction at the CoP
             moment = Rh @ np.array([-cop[1], cop[0], 0.0]) * self.mass * G  # (−Δy, Δx)·M·g, heading → world
             toes = [self.jid[ACTUATED_JOINTS[st_off + j]] for j in (4, 5)]  # stance toe_pitch, toe_roll
             axes = np.stack([data.xaxis[j] for j in toes], axis=1)[:2]
@@ -285,22 +323,17 @@ class Teacher:
         for j in (0, 2):  # stance hip_roll, hip_pitch
             name = ACTUATED_JOINTS[st_off + j]
             tau[st_off + j] += cfg.torso_damping * float(w_torso @ data.xaxis[self.jid[name]])
+        return tau
 
-        targets = self.q_nom.copy()
-        targets[0:12] = q_leg
-        # --- 3.11 arms: counter-swing against the opposite leg --------------------------------------------------
+    def _arm_swing(self, data, targets: np.ndarray) -> np.ndarray:
+        """Step 6, the arms: they counter-swing against the opposite leg's hip pitch."""
         qj = data.qpos[self.idx.act_qpos]
         dev_l = qj[2] - self.q_nom[2]
         dev_r = qj[8] - self.q_nom[8]
-        g, lim = cfg.arm_swing_gain, cfg.arm_swing_limit
+        g, lim = self.cfg.arm_swing_gain, self.cfg.arm_swing_limit
         targets[self.slot["left_shoulder_pitch"]] += _clip(float(-g * dev_r), -lim, lim)
         targets[self.slot["right_shoulder_pitch"]] += _clip(float(-g * dev_l), -lim, lim)
-        targets = targets + tau / self.kp
-        targets = np.minimum(np.maximum(targets, self.lo), self.hi)
-        info = {"phase": s, "stance": self.stance, "foothold": (ux, uy), "ik_error": ik_err,
-                "integrator": self.integ, "feedforward": ff,
-                "psi_star": self.psi_star, "swing_target": p_sw_star}
-        return targets, info
+        return targets
 
     # ------------------------------------------------------------------------------------------------------------
     def _knee_gravity(self, data, side: int) -> float:
