@@ -39,7 +39,7 @@ from ntp_lite.config import (
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.layout import ACTION_DIM
 from ntp_lite.robot import RobotConfig
-from ntp_lite.sim import DigitEnv, EnvConfig
+from ntp_lite.sim import DigitEnv, EnvConfig, run_lockstep
 from ntp_lite.teacher import Teacher, TeacherConfig
 
 SOURCES = ("teacher", "model_based")
@@ -249,8 +249,26 @@ def ou_noise(spec: dict | None, n: int, dt: float, dim: int = ACTION_DIM) -> np.
     return x
 
 
+class _Labelled:
+    """The policy of a recorded episode (one env): the teacher labels every tick with its clean target; its target
+    plus the episode's injected noise drives the robot, or the student's action does (DAgger)."""
+
+    def __init__(self, teacher: Teacher, env: DigitEnv, noise: np.ndarray, student=None):
+        self.teacher, self.env, self.noise, self.student, self.k = teacher, env, noise, student, 0
+
+    def act(self, obs):
+        self.label, self.info = self.teacher.act(self.env.data, self.env.command)
+        executed = self.student.act(obs)[0] if self.student is not None else self.label + self.noise[self.k]
+        self.k += 1
+        return executed[None]
+
+    def keep(self, mask):
+        pass
+
+
 def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: bool = False, student=None):
-    """Roll out one episode of ``cfg`` with the teacher on ``env``. Returns (EpisodeResult, frames or None).
+    """Roll out one episode of ``cfg`` with the teacher on ``env`` (the kit's one episode runner,
+    :func:`ntp_lite.sim.run_lockstep`, over one env). Returns (EpisodeResult, frames or None).
 
     ``student``: a :class:`ntp_lite.policy.StudentPolicy` that drives the robot instead (DAgger, ``ntp_lite.dagger``):
     the teacher then only labels the states the student visits, and its targets are still the recorded actions.
@@ -273,34 +291,37 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     obs_l, act_l, pos_l, vel_l, yaw_l, cmd_l, u_l, st_l, frames = [], [], [], [], [], [], [], [], []
     seg = 1
     push = draws.get("push")
-    fell, fall_time = False, None
-    noise = ou_noise(draws.get("action_noise"), n, cfg.env.control_dt)
-    for k in range(n):
+    policy = _Labelled(teacher, env, ou_noise(draws.get("action_noise"), n, cfg.env.control_dt), student)
+    obs = obs[None]
+    last_info = info
+
+    def before(k, live):  # the schedule's commands, the push; the state the teacher sees, recorded
+        nonlocal seg
         t = k * cfg.env.control_dt
         while seg < len(schedule) and t >= schedule[seg][0] - 1e-9:
             env.set_command(schedule[seg][1:])
             seg += 1
         if push is not None and abs(t - push["time"]) < cfg.env.control_dt / 2:
             env.push(push["force"], push["duration"])
-        targets, tinfo = teacher.act(env.data, env.command)
-        obs_l.append(obs)
-        pos_l.append(info["base_pos"])
-        yaw_l.append(info["yaw"])
-        c, s = np.cos(info["yaw"]), np.sin(info["yaw"])
-        v = info["base_lin_vel"]
+        obs_l.append(obs[0].copy())
+        pos_l.append(last_info["base_pos"])
+        yaw_l.append(last_info["yaw"])
+        c, s = np.cos(last_info["yaw"]), np.sin(last_info["yaw"])
+        v = last_info["base_lin_vel"]
         vel_l.append((c * v[0] + s * v[1], -s * v[0] + c * v[1]))
         cmd_l.append(env.command.copy())
-        u_l.append(tinfo["foothold"])
-        st_l.append(tinfo["stance"])
-        executed = student.act(obs[None])[0] if student is not None else targets + noise[k]
-        obs, _, terminated, truncated, info = env.step(executed)
-        # the recorded action is the teacher's clean target (clipped as the env clips), never the noisy one
-        act_l.append(np.clip(targets, env.action_low, env.action_high))
+
+    def after(k, stepped, infos):  # the teacher's label: its clean target (clipped as the env clips)
+        nonlocal last_info
+        u_l.append(policy.info["foothold"])
+        st_l.append(policy.info["stance"])
+        act_l.append(np.clip(policy.label, env.action_low, env.action_high))
         if record_frames:
             frames.append(env.render())
-        if terminated:
-            fell, fall_time = True, float(info["time"])
-            break
+        last_info = infos[0]
+
+    run = run_lockstep([env], obs, policy, n, before=before, after=after)
+    fell, fall_time = bool(run.fell[0]), (float(run.fall_time[0]) if run.fell[0] else None)
     T = len(obs_l)
     complete = cfg.source == "teacher"
     actions = np.asarray(act_l, np.float32) if complete else np.zeros((T, ACTION_DIM), np.float32)

@@ -16,6 +16,9 @@
   warnings); ``info["fell"]`` / ``info["diverged"]`` say which. Truncation at ``episode_seconds``.
 * ``info`` carries privileged state for teachers and metrics (base position, quaternion, world linear velocity,
   yaw, CoM), never part of the observation.
+
+``run_lockstep`` is the kit's one episode runner: envs stepped together under one batched policy, for the
+evaluations (``ntp_lite.evaluate``), the teacher's and DAgger's recorded episodes (``ntp_lite.rollouts``) and clips.
 """
 
 from __future__ import annotations
@@ -269,6 +272,70 @@ class DigitEnv(Driven, gym.Env):
             "yaw": float(yaw_of(d.qpos[3:7])), "com": d.subtree_com[self.idx.torso].copy(),
             "command_raw": self.command_raw.copy(), "command": self.command.copy(),
         }
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The one episode runner: envs stepped in lockstep under one batched policy (evaluations, rollouts, clips).
+
+# A policy's batch never shrinks below this many rows: a student's actions for an env are then bit for bit those
+# it gets in a full batch (measured on a 2-core Xeon, one and two threads: PyTorch's CPU matrix products round
+# differently for 1 and 2 rows, for 3 to 34 exactly as in a batch of 35).
+MIN_POLICY_BATCH = 4
+
+
+def live_rows(live: np.ndarray) -> np.ndarray:
+    """Which of the policy's rows to keep once some episodes ended: the live ones, and the first ended ones as
+    padding up to ``MIN_POLICY_BATCH`` (their actions are not used)."""
+    keep = live.copy()
+    for i in np.flatnonzero(~live)[:max(0, min(MIN_POLICY_BATCH, len(live)) - int(live.sum()))]:
+        keep[i] = True
+    return keep
+
+
+class Lockstep(NamedTuple):
+    """What :func:`run_lockstep` returns, per env: whether it fell, when [s] (NaN if not), its last tick."""
+
+    fell: np.ndarray  # (B,) bool
+    fall_time: np.ndarray  # (B,)
+    last: np.ndarray  # (B,) int
+
+
+def run_lockstep(envs: list[DigitEnv], obs: np.ndarray, policy, steps: int, *, before=None,
+                 after=None) -> Lockstep:
+    """Step ``envs`` (already reset; ``obs`` their (B, 49) observations, updated in place) under one batched
+    ``policy`` (``act(obs) -> actions``, ``keep(mask)``, already reset) for at most ``steps`` ticks.
+
+    Each tick: ``before(k, live)`` (what acts on the robots from outside: commands, pushes), one ``policy.act`` for
+    the robots still walking, one ``env.step`` each, then ``after(k, stepped, infos)`` (the envs that stepped and
+    their ``info``, for records). An episode that ends (a fall) leaves the policy's batch (``policy.keep``, padded to
+    :data:`MIN_POLICY_BATCH` rows), so a student computes only for the robots still walking, and the run stops when
+    every episode has ended."""
+    B = len(envs)
+    alive = np.ones(B, bool)
+    fall_time = np.full(B, np.nan)
+    last = np.full(B, steps - 1)
+    rows = np.arange(B)  # the envs the policy acts for: the live ones (padded to MIN_POLICY_BATCH)
+    for k in range(steps):
+        if not alive.any():
+            break
+        if before is not None:
+            before(k, alive)
+        actions = policy.act(obs[rows])
+        stepped = np.flatnonzero(alive)
+        infos = {}
+        for a, b in zip(actions, rows, strict=True):
+            if alive[b]:
+                obs[b], _, term, _, infos[b] = envs[b].step(a)
+                if term:
+                    alive[b] = False
+                    fall_time[b], last[b] = infos[b]["time"], k
+        keep = live_rows(alive[rows])
+        if alive.any() and not keep.all():
+            policy.keep(keep)
+            rows = rows[keep]
+        if after is not None:
+            after(k, stepped, infos)
+    return Lockstep(~alive, fall_time, last)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -108,3 +108,33 @@ def test_no_module_imports_another_modules_private_name():
     leaks = [f"{p.relative_to(PKG.parent)}: {n}" for p in sorted(PKG.rglob("*.py"))
              for n in private_imports(p.read_text())]
     assert not leaks, leaks
+
+
+# Where an env may be stepped: the one episode runner (sim.run_lockstep), standing under pure PD (sim.stand) and the
+# physics benchmark's raw step rate. Every rollout, evaluation and clip goes through run_lockstep.
+ENV_STEP_ALLOWED = {("sim.py", "run_lockstep"), ("sim.py", "stand"), ("benchmarks/physics.py", "env_steps")}
+
+
+def env_step_calls(tree: ast.AST, name: str) -> set[tuple[str, str]]:
+    """(file, enclosing top-level function) of every ``X.step(...)`` call in one module but an optimiser's or a
+    learning-rate schedule's."""
+    found = set()
+    for top in tree.body:
+        for node in ast.walk(top):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "step"
+                    and not any(w in ast.unparse(node.func.value).lower() for w in ("opt", "sched"))):
+                found.add((name, getattr(top, "name", "<module>")))
+    return found
+
+
+def test_env_step_calls_are_seen():
+    tree = ast.parse("def loop(envs):\n    for e in envs:\n        e.step(a)\n        optimizer.step()\n")
+    assert env_step_calls(tree, "x.py") == {("x.py", "loop")}
+
+
+def test_every_episode_goes_through_the_one_runner():
+    calls = set()
+    for p in PKG.rglob("*.py"):
+        calls |= env_step_calls(ast.parse(p.read_text()), str(p.relative_to(PKG)))
+    assert calls <= ENV_STEP_ALLOWED, f"env.step outside the one episode runner: {sorted(calls - ENV_STEP_ALLOWED)}"
+    assert ("sim.py", "run_lockstep") in calls

@@ -64,7 +64,6 @@ from ntp_lite.evaluate.policies import (  # noqa: F401
 )
 from ntp_lite.evaluate.runner import (  # noqa: F401
     GROUP,
-    MIN_POLICY_BATCH,
     clip,
     evaluate,
     run_batch,
@@ -86,6 +85,7 @@ from ntp_lite.evaluate.scenarios import (  # noqa: F401
     sample_commands,
     yaw_cases,
 )
+from ntp_lite.sim import MIN_POLICY_BATCH  # noqa: F401
 
 
 def parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, ...]:

@@ -16,7 +16,7 @@ from ntp_lite.evaluate.scenarios import SCENARIOS, EvalConfig
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import TORSO_BODY, build_model
-from ntp_lite.sim import DigitEnv, EnvConfig, feet_on_floor
+from ntp_lite.sim import DigitEnv, EnvConfig, feet_on_floor, run_lockstep
 
 GROUP = ["friction", "payload", "leg_scale"]  # what changes the compiled model: one model per group
 
@@ -34,21 +34,6 @@ def world_model(env_cfg: EnvConfig, friction: float, payload: float, leg_scale: 
         model.body_mass[torso] += payload  # a point mass at the torso's CoM: its inertia about the CoM is unchanged
         mujoco.mj_setConst(model, mujoco.MjData(model))
     return model
-
-
-# A policy's batch never shrinks below this many rows: a student's actions for an env are then bit for bit those
-# it gets in a full batch (measured on a 2-core Xeon, one and two threads: PyTorch's CPU matrix products round
-# differently for 1 and 2 rows, for 3 to 34 exactly as in a batch of 35).
-MIN_POLICY_BATCH = 4
-
-
-def _live_rows(live: np.ndarray) -> np.ndarray:
-    """Which of the policy's rows to keep once some episodes ended: the live ones, and the first ended ones as
-    padding up to ``MIN_POLICY_BATCH`` (their actions are not used)."""
-    keep = live.copy()
-    for i in np.flatnonzero(~live)[:max(0, min(MIN_POLICY_BATCH, len(live)) - int(live.sum()))]:
-        keep[i] = True
-    return keep
 
 
 def run_batch(policy: Policy, cases: pd.DataFrame, env_cfg: EnvConfig, start_jitter: float = 0.0) -> dict:
@@ -74,33 +59,18 @@ def run_batch(policy: Policy, cases: pd.DataFrame, env_cfg: EnvConfig, start_jit
     xy, yaw = np.zeros((B, T, 2)), np.zeros((B, T))
     qj, dqj = np.zeros((B, T, ACTION_DIM)), np.zeros((B, T, ACTION_DIM))
     feet, contact = np.zeros((B, T, 2, 3)), np.zeros((B, T, 2), bool)
-    alive = np.ones(B, bool)
-    fall_time = np.full(B, np.nan)
     start = [(e.data.qpos[0:2].copy(), float(yaw_of(e.data.qpos[3:7]))) for e in envs]
     push_k = [int(round(t / env_cfg.control_dt)) if np.isfinite(t) else -1 for t in cases["push_time"]]
     push_f = cases[["push_fx", "push_fy"]].to_numpy()
+    push_s = cases["push_duration"].to_numpy(float)
     idx = envs[0].idx
-    rows = np.arange(B)  # the envs the policy acts for: the live ones (padded to MIN_POLICY_BATCH)
-    last = np.full(B, T - 1)  # each episode's last recorded tick
-    for k in range(T):
-        if not alive.any():
-            break
-        actions = policy.act(obs[rows])
-        stepped = np.flatnonzero(alive)
-        for a, b in zip(actions, rows, strict=True):
-            if alive[b]:
-                e = envs[b]
-                if k == push_k[b]:
-                    e.push(push_f[b], float(cases["push_duration"].iloc[b]))
-                o, _, term, _, info = e.step(a)
-                obs[b] = o
-                if term:
-                    alive[b] = False
-                    fall_time[b], last[b] = info["time"], k
-        keep = _live_rows(alive[rows])
-        if alive.any() and not keep.all():
-            policy.keep(keep)
-            rows = rows[keep]
+
+    def push(k, live):
+        for b in np.flatnonzero(live):
+            if k == push_k[b]:
+                envs[b].push(push_f[b], float(push_s[b]))
+
+    def record(k, stepped, infos):
         for b in stepped:
             d = envs[b].data
             xy[b, k] = d.qpos[0:2]
@@ -109,15 +79,17 @@ def run_batch(policy: Policy, cases: pd.DataFrame, env_cfg: EnvConfig, start_jit
             dqj[b, k] = obs[b, OBS_FIELDS["joint_vel"]]
             feet[b, k] = d.site_xpos[idx.foot_sites]
             contact[b, k] = feet_on_floor(d, idx)
-    for b in np.flatnonzero(~alive):  # an ended episode's record holds its last state
+
+    run = run_lockstep(envs, obs, policy, T, before=push, after=record)
+    for b in np.flatnonzero(run.fell):  # an ended episode's record holds its last state
         for rec in (xy, yaw, qj, dqj, feet, contact):
-            rec[b, last[b] + 1:] = rec[b, last[b]]
+            rec[b, run.last[b] + 1:] = rec[b, run.last[b]]
     for e in envs:
         e.close()
     refs = np.stack([reference_path(tuple(c), T + 1, env_cfg.control_dt, s[0], s[1])[1:] for c, s in
                      zip(cases[["vx", "vy", "yaw_rate"]].to_numpy(), start, strict=True)])
-    return {"xy": xy, "yaw": yaw, "qj": qj, "dqj": dqj, "feet": feet, "contact": contact, "fell": ~alive,
-            "fall_time": fall_time, "refs": refs}
+    return {"xy": xy, "yaw": yaw, "qj": qj, "dqj": dqj, "feet": feet, "contact": contact, "fell": run.fell,
+            "fall_time": run.fall_time, "refs": refs}
 
 
 def run_cases(policy_factory, cases: pd.DataFrame, cfg: EvalConfig | None = None, *, jobs: int = 1,
@@ -183,21 +155,23 @@ def clip(policy_factory, command, *, seconds: float = 6.0, push: tuple[float, fl
     env_cfg = dataclasses.replace(env_cfg or EnvConfig.default(), episode_seconds=seconds)
     env = DigitEnv(env_cfg)
     policy = policy_factory()
-    obs, _ = env.reset(options={"command": tuple(command)})
+    obs = env.reset(options={"command": tuple(command)})[0][None]
     bind(policy, [env])
     policy.reset(1)
     x0, yaw0 = env.data.qpos[:2].copy(), float(yaw_of(env.data.qpos[3:7]))
-    frames, xy, fell, fall_time = [], [], False, None
-    for k in range(env_cfg.max_steps):
+    frames, xy = [], []
+
+    def shove(k, live):
         if push is not None and k == int(round(push[2] / env_cfg.control_dt)):
             env.push(push[:2], 0.1)
-        obs, _, term, _, info = env.step(policy.act(obs[None])[0])
+
+    def record(k, stepped, infos):
         xy.append(env.data.qpos[:2].copy())
         if k % every == 0:
             frames.append(env.render())
-        if term:
-            fell, fall_time = True, info["time"]
-            break
+
+    run = run_lockstep([env], obs, policy, env_cfg.max_steps, before=shove, after=record)
+    fell, fall_time, k = bool(run.fell[0]), (float(run.fall_time[0]) if run.fell[0] else None), int(run.last[0])
     dist = float(np.linalg.norm(env.data.qpos[:2] - x0))
     env.close()
     xy = np.asarray(xy + [xy[-1]] * (env_cfg.max_steps - len(xy)))  # a fallen robot stays where it fell
