@@ -183,21 +183,7 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     s.option.gravity = [0.0, 0.0, -9.81]
     s.visual.quality.shadowsize = 1024  # the 4096 default costs ~0.4 s per frame on a CPU renderer
 
-    # visuals only: a sky and a checker floor so videos show motion
-    s.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-                  rgb1=[0.55, 0.7, 0.9], rgb2=[0.1, 0.12, 0.15], width=64, height=64)
-    s.add_texture(name="checker", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-                  rgb1=[0.75, 0.75, 0.75], rgb2=[0.6, 0.6, 0.62], width=256, height=256)
-    s.add_material(name="floor", textures=["", "checker"], texrepeat=[8, 8])
-    floor = s.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],
-                                 material="floor")
-    floor.contype, floor.conaffinity, floor.priority = 1, 0, 1
-    floor.friction = list(cfg.floor_friction)
-    floor.solref = list(cfg.floor_solref)
-    if cfg.floor_solimp is not None:
-        floor.solimp = list(cfg.floor_solimp)
-    s.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
-
+    _add_world(s, cfg)
     torso = s.worldbody.add_body(name=TORSO_BODY, pos=[0, 0, 1.0])
     torso.add_freejoint(name="base")
     _set_inertial(torso, TORSO_BODY, "left")
@@ -215,6 +201,40 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     for side in SIDES:
         _build_chain(torso, side, ARM_JOINTS, cfg, bodies)
 
+    _add_feet(s, bodies)
+    _add_drives_and_sensors(s)
+
+    # keyframe `stand`: soles 0.5 mm above the floor
+    sole = _leg_anchor("toe_pitch", "left", cfg.leg_scale)[2] + _FOOT_CENTRE_FROM_TOE[2] - _FOOT_HALF[2]
+    z0 = -sole + 0.0005
+    torso.pos = [0, 0, z0]
+    qj = [nominal_qpos_joint(f"{side}_{j}") for side in SIDES for j in LEG_JOINTS]
+    qj += [nominal_qpos_joint(f"{side}_{j}") for side in SIDES for j in ARM_JOINTS]
+    s.add_key(name=KEYFRAME, qpos=[0, 0, z0, 1, 0, 0, 0, *qj], ctrl=[nominal_qpos_joint(j) for j in ACTUATED_JOINTS])
+    return s
+
+
+def _add_world(s: mujoco.MjSpec, cfg: RobotConfig) -> None:
+    """Visuals (a sky and a checker floor so videos show motion), the floor plane with its contact parameters, a
+    light."""
+    s.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                  rgb1=[0.55, 0.7, 0.9], rgb2=[0.1, 0.12, 0.15], width=64, height=64)
+    s.add_texture(name="checker", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                  rgb1=[0.75, 0.75, 0.75], rgb2=[0.6, 0.6, 0.62], width=256, height=256)
+    s.add_material(name="floor", textures=["", "checker"], texrepeat=[8, 8])
+    floor = s.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05],
+                                 material="floor")
+    floor.contype, floor.conaffinity, floor.priority = 1, 0, 1
+    floor.friction = list(cfg.floor_friction)
+    floor.solref = list(cfg.floor_solref)
+    if cfg.floor_solimp is not None:
+        floor.solimp = list(cfg.floor_solimp)
+    s.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+
+
+def _add_feet(s: mujoco.MjSpec, bodies: dict) -> None:
+    """Per side: the foot's sole box and mid-sole site, the hand site, and the Achilles closure (an equality that
+    keeps tarsus = c0 - knee)."""
     for side in SIDES:
         foot = bodies[f"{side}_foot"]
         centre = _mirror_vec(_FOOT_CENTRE_FROM_TOE, side)  # relative to the foot body origin (the toe joint)
@@ -232,6 +252,10 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
         eq.data[:5] = [0.0, -1.0, 0.0, 0.0, 0.0]
         eq.solref = [0.002, 1.0]
 
+
+def _add_drives_and_sensors(s: mujoco.MjSpec) -> None:
+    """Foot, tarsus and shin contact pairs between the legs; one position servo per actuated joint, in motor-slot
+    order; the IMU and centre-of-mass sensors."""
     for a, b in (("left_foot", "right_foot"), ("left_tarsus", "right_tarsus"), ("left_shin", "right_shin")):
         p = s.add_pair(name=f"{a}__{b}", geomname1=a, geomname2=b)
         p.condim = 3
@@ -257,15 +281,6 @@ def build_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
                  objname=TORSO_BODY)
     s.add_sensor(name="angmom", type=mujoco.mjtSensor.mjSENS_SUBTREEANGMOM, objtype=mujoco.mjtObj.mjOBJ_BODY,
                  objname=TORSO_BODY)
-
-    # keyframe `stand`: soles 0.5 mm above the floor
-    sole = _leg_anchor("toe_pitch", "left", cfg.leg_scale)[2] + _FOOT_CENTRE_FROM_TOE[2] - _FOOT_HALF[2]
-    z0 = -sole + 0.0005
-    torso.pos = [0, 0, z0]
-    qj = [nominal_qpos_joint(f"{side}_{j}") for side in SIDES for j in LEG_JOINTS]
-    qj += [nominal_qpos_joint(f"{side}_{j}") for side in SIDES for j in ARM_JOINTS]
-    s.add_key(name=KEYFRAME, qpos=[0, 0, z0, 1, 0, 0, 0, *qj], ctrl=[nominal_qpos_joint(j) for j in ACTUATED_JOINTS])
-    return s
 
 
 def _collide(geom) -> None:

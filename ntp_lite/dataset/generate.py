@@ -209,14 +209,7 @@ def generate(
     shard_size = _check_int("shard_size", shard_size, 1)
     if jobs != -1:
         jobs = _check_int("jobs", jobs, 1)
-    if shard is not None:
-        if (
-            not isinstance(shard, (tuple, list))
-            or len(shard) != 2
-            or not all(isinstance(v, int) and not isinstance(v, bool) for v in shard)
-            or not 0 <= shard[0] < shard[1]
-        ):
-            raise ValueError(f"shard: expected (i, n) with 0 <= i < n, got {shard!r}")
+    _check_shard(shard)
     check_config(config)
     spec = _run_spec(config, seed, n_episodes, shard_size, bool(keep_falls))
     _claim_root(root, spec)
@@ -231,10 +224,33 @@ def generate(
     todo = [k for k in mine if k not in manifests]
     skipped = [k for k in mine if k in manifests]
 
+    work = (make_episode, seed, bool(keep_falls), run_hash, gen_hash)
+    _run_shards(root, todo, manifests, shard_size, n_episodes, work, jobs, progress)
+    finalized = shard is None
+    if finalized:  # every shard is complete now; a partial (cluster) run leaves this to finalize()
+        _finalize(root, spec, manifests, n_shards)
+    covered = [manifests[k] for k in mine]
+    return _result(root, covered, todo, skipped, finalized)
+
+
+def _check_shard(shard) -> None:
+    if shard is not None and (
+        not isinstance(shard, (tuple, list))
+        or len(shard) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in shard)
+        or not 0 <= shard[0] < shard[1]
+    ):
+        raise ValueError(f"shard: expected (i, n) with 0 <= i < n, got {shard!r}")
+
+
+def _run_shards(root: Path, todo: list[int], manifests: dict[int, dict], shard_size: int, n_episodes: int,
+                work: tuple, jobs: int, progress: bool) -> None:
+    """Run the shards ``todo`` (``work`` = make_episode, seed, keep_falls, run hash, generator hash), adding each
+    one's manifest to ``manifests``: in order in this process, or ``jobs`` at a time in worker processes."""
+    from tqdm import tqdm
+
     def bounds(k):
         return k * shard_size, min((k + 1) * shard_size, n_episodes)
-
-    from tqdm import tqdm
 
     total = sum(bounds(k)[1] - bounds(k)[0] for k in todo)
     with tqdm(total=total, desc=f"generate {root.name}", unit="ep", disable=not progress) as bar:
@@ -245,27 +261,15 @@ def generate(
                 offsets = None
                 if all(p is not None for p in prev):
                     offsets = (sum(p["episodes"] for p in prev), sum(p["frames"] for p in prev))
-                manifests[k] = _run_shard(
-                    root, k, *bounds(k), make_episode, seed, bool(keep_falls), run_hash, gen_hash, offsets
-                )
+                manifests[k] = _run_shard(root, k, *bounds(k), *work, offsets)
                 bar.update(bounds(k)[1] - bounds(k)[0])
         elif todo:
             from joblib import Parallel, delayed
 
-            tasks = (
-                delayed(_run_shard)(
-                    root, k, *bounds(k), make_episode, seed, bool(keep_falls), run_hash, gen_hash, None
-                )
-                for k in todo
-            )
+            tasks = (delayed(_run_shard)(root, k, *bounds(k), *work, None) for k in todo)
             for man in Parallel(n_jobs=jobs, backend="loky", return_as="generator_unordered")(tasks):
                 manifests[man["shard"]] = man
                 bar.update(man["stop"] - man["first"])
-    finalized = shard is None
-    if finalized:  # every shard is complete now; a partial (cluster) run leaves this to finalize()
-        _finalize(root, spec, manifests, n_shards)
-    covered = [manifests[k] for k in mine]
-    return _result(root, covered, todo, skipped, finalized)
 
 
 def _result(

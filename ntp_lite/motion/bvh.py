@@ -115,28 +115,8 @@ def load_bvh(path: str | Path, unit: str | float = "auto", up: str = "y") -> Mot
     """
     path = Path(path)
     joints, data, frame_time = _parse_bvh(path)
+    glob_p = _forward_kinematics(path, joints, data)
     T = len(data)
-    glob_p, glob_R = [None] * len(joints), [None] * len(joints)
-    col = 0
-    for j, (name, parent, off, ch) in enumerate(joints):
-        if off is None:
-            raise MotionError(path, f"{name}.OFFSET", "missing OFFSET")
-        local_p = np.broadcast_to(off, (T, 3)).copy()
-        R = np.broadcast_to(np.eye(3), (T, 3, 3)).copy()
-        for c in ch:
-            v = data[:, col]
-            col += 1
-            if c.endswith("position"):
-                local_p[:, "XYZ".index(c[0])] += v
-            elif c.endswith("rotation"):
-                R = R @ euler_rotation(c[0].lower(), np.deg2rad(v))
-            else:
-                raise MotionError(path, f"{name}.CHANNELS", f"unknown channel {c!r}")
-        if parent < 0:
-            glob_p[j], glob_R[j] = local_p, R
-        else:
-            glob_p[j] = glob_p[parent] + np.einsum("tij,tj->ti", glob_R[parent], local_p)
-            glob_R[j] = glob_R[parent] @ R
     by_name = {}
     for j, (name, *_rest) in enumerate(joints):
         by_name.setdefault(name.split(":")[-1], j)
@@ -151,9 +131,7 @@ def load_bvh(path: str | Path, unit: str | float = "auto", up: str = "y") -> Mot
     if missing:
         raise MotionError(path, "joints", f"no joints for {missing}; expected names like {_BVH_MAP['l_hip']}")
     if up == "y":
-        pos = np.stack(
-            [pos[..., 2], pos[..., 0], pos[..., 1]], -1
-        )  # (x, y, z) -> (z, x, y): right-handed, z up
+        pos = np.stack([pos[..., 2], pos[..., 0], pos[..., 1]], -1)  # (x, y, z) -> (z, x, y): right-handed, z up
     elif up != "z":
         raise MotionError(path, "up", f"expected 'y' or 'z', got {up!r}")
     raw_leg = np.median(np.linalg.norm(pos[:, KP["l_hip"]] - pos[:, KP["l_ankle"]], axis=1))
@@ -188,6 +166,34 @@ def load_bvh(path: str | Path, unit: str | float = "auto", up: str = "y") -> Mot
     clip = canonicalize(clip)
     clip.contact = estimate_contact(clip)
     return clip
+
+
+def _forward_kinematics(path: Path, joints: list, data: np.ndarray) -> list[np.ndarray]:
+    """Each joint's (T, 3) world position in file units: its OFFSET plus position channels, its rotation channels
+    applied in the listed order, composed down the hierarchy."""
+    T = len(data)
+    glob_p, glob_R = [None] * len(joints), [None] * len(joints)
+    col = 0
+    for j, (name, parent, off, ch) in enumerate(joints):
+        if off is None:
+            raise MotionError(path, f"{name}.OFFSET", "missing OFFSET")
+        local_p = np.broadcast_to(off, (T, 3)).copy()
+        R = np.broadcast_to(np.eye(3), (T, 3, 3)).copy()
+        for c in ch:
+            v = data[:, col]
+            col += 1
+            if c.endswith("position"):
+                local_p[:, "XYZ".index(c[0])] += v
+            elif c.endswith("rotation"):
+                R = R @ euler_rotation(c[0].lower(), np.deg2rad(v))
+            else:
+                raise MotionError(path, f"{name}.CHANNELS", f"unknown channel {c!r}")
+        if parent < 0:
+            glob_p[j], glob_R[j] = local_p, R
+        else:
+            glob_p[j] = glob_p[parent] + np.einsum("tij,tj->ti", glob_R[parent], local_p)
+            glob_R[j] = glob_R[parent] @ R
+    return glob_p
 
 
 def _bvh_clip(request: ClipRequest) -> tuple[MotionClip, None]:

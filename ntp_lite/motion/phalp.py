@@ -63,37 +63,7 @@ def load_phalp(
             "arbitrary code: pass trusted=True (--trust-pickle) only for files "
             "you made or trust",
         )
-    import pickle
-
-    try:
-        with open(path, "rb") as f:
-            doc = pickle.load(f)  # noqa: S301 - explicitly trusted by the caller
-    except Exception as e:  # noqa: BLE001 - any unpickling failure is a malformed file
-        raise MotionError(path, "pickle", f"cannot unpickle ({type(e).__name__}: {e})") from None
-    if not isinstance(doc, dict) or not doc:
-        raise MotionError(
-            path, "frames", f"expected a non-empty dict keyed by frame path, got {type(doc).__name__}"
-        )
-    frames = sorted(doc)
-    per_track: dict[int, dict[int, tuple]] = {}
-    for fi, key in enumerate(frames):
-        rec = doc[key]
-        if not isinstance(rec, dict):
-            raise MotionError(path, f"{key}", f"expected a dict per frame, got {type(rec).__name__}")
-        tids = rec.get("tid", rec.get("tracked_ids"))
-        if tids is None or "3d_joints" not in rec or "camera" not in rec:
-            raise MotionError(path, f"{key}", "each frame needs 'tid', '3d_joints' and 'camera'")
-        ghosts = rec.get("tracked_time", [0] * len(tids))
-        for d, tid in enumerate(tids):
-            j = np.asarray(rec["3d_joints"][d], float)
-            cam = np.asarray(rec["camera"][d], float).reshape(-1)
-            if j.ndim != 2 or j.shape[0] < 25 or j.shape[1] != 3 or cam.shape != (3,):
-                raise MotionError(
-                    path,
-                    f"{key}.3d_joints",
-                    f"expected (>= 25, 3) joints and a 3-vector camera, got {j.shape} and {cam.shape}",
-                )
-            per_track.setdefault(int(tid), {})[fi] = (j[:25] + cam, int(ghosts[d]) > 0)
+    per_track = _read_tracks(path)
     if track is None:
         track = max(per_track, key=lambda k: len(per_track[k]))
     if track not in per_track:
@@ -132,6 +102,43 @@ def load_phalp(
     clip = canonicalize(clip)
     clip.contact = estimate_contact(clip)
     return clip
+
+
+def _read_tracks(path: Path) -> dict[int, dict[int, tuple]]:
+    """The tracker's pickle as {track id: {frame index: (25 OpenPose joints + camera, is a ghost)}}, frames in
+    sorted key order; a malformed file or frame is a :class:`MotionError` naming it."""
+    import pickle
+
+    try:
+        with open(path, "rb") as f:
+            doc = pickle.load(f)  # noqa: S301 - explicitly trusted by the caller
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a malformed file
+        raise MotionError(path, "pickle", f"cannot unpickle ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict) or not doc:
+        raise MotionError(
+            path, "frames", f"expected a non-empty dict keyed by frame path, got {type(doc).__name__}"
+        )
+    frames = sorted(doc)
+    per_track: dict[int, dict[int, tuple]] = {}
+    for fi, key in enumerate(frames):
+        rec = doc[key]
+        if not isinstance(rec, dict):
+            raise MotionError(path, f"{key}", f"expected a dict per frame, got {type(rec).__name__}")
+        tids = rec.get("tid", rec.get("tracked_ids"))
+        if tids is None or "3d_joints" not in rec or "camera" not in rec:
+            raise MotionError(path, f"{key}", "each frame needs 'tid', '3d_joints' and 'camera'")
+        ghosts = rec.get("tracked_time", [0] * len(tids))
+        for d, tid in enumerate(tids):
+            j = np.asarray(rec["3d_joints"][d], float)
+            cam = np.asarray(rec["camera"][d], float).reshape(-1)
+            if j.ndim != 2 or j.shape[0] < 25 or j.shape[1] != 3 or cam.shape != (3,):
+                raise MotionError(
+                    path,
+                    f"{key}.3d_joints",
+                    f"expected (>= 25, 3) joints and a 3-vector camera, got {j.shape} and {cam.shape}",
+                )
+            per_track.setdefault(int(tid), {})[fi] = (j[:25] + cam, int(ghosts[d]) > 0)
+    return per_track
 
 
 def _gravity_align(pos, valid, path):

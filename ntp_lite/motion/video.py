@@ -79,21 +79,7 @@ def emulate_video(clip: MotionClip, cfg: VideoNoiseConfig | None = None, seed: i
     # 2: body shape (global bone scale about the pelvis)
     rel = (pos - pel[:, None]) * rng.normal(1.0, cfg.bone_scale_sd)
     # 3: articulated noise, anisotropic in camera axes, correlated in time, per-limb depth offsets
-    ray = pel - cam
-    ray[:, 2] = 0
-    depth = ray / np.linalg.norm(ray, axis=1, keepdims=True)  # (T, 3) horizontal viewing direction
-    lat = np.stack([-depth[:, 1], depth[:, 0], np.zeros(T)], -1)
-    up = np.array([0.0, 0.0, 1.0])
-    n = _ar_noise(rng, (T, K, 3), cfg.ar_rho, cfg.white_frac)
-    fast = np.zeros(K)
-    fast[[KP["l_ankle"], KP["r_ankle"], KP["l_toe"], KP["r_toe"], KP["l_wrist"], KP["r_wrist"]]] = 1.0
-    sig = cfg.sigma_xy * (1 + 0.5 * fast)[None, :, None]  # motion-blur inflation on fast segments
-    limb_off = rng.normal(0, cfg.limb_depth_offset, K)
-    noise = (
-        n[..., 0:1] * sig * lat[:, None]
-        + n[..., 1:2] * sig * up
-        + (n[..., 2:3] * sig * cfg.depth_factor + limb_off[None, :, None]) * depth[:, None]
-    )
+    noise = _articulated_noise(rng, cfg, pel, cam, K)
     rel = rel + noise
     # 4: root depth scale drift
     s0 = np.exp(rng.normal(0, cfg.scale_sd))
@@ -108,16 +94,7 @@ def emulate_video(clip: MotionClip, cfg: VideoNoiseConfig | None = None, seed: i
     pos = (pos - centre) @ Rt.T + centre
     pos[..., 2] += rng.choice([-1, 1]) * rng.uniform(*cfg.height_offset)
     # 6: left/right leg swaps
-    swaps = []
-    t = 0
-    while t < T:
-        if rng.random() < cfg.swap_rate:
-            L = int(rng.integers(cfg.swap_len[0], cfg.swap_len[1] + 1))
-            for a, b in LR_PAIRS[:5]:
-                pos[t : t + L, [a, b]] = pos[t : t + L, [b, a]]
-            swaps.append([t, min(T, t + L)])
-            t += L
-        t += 1
+    swaps = _swap_legs(rng, cfg, pos)
     # 9: tracker smoothing (before drops: the tracker smooths what it saw)
     if cfg.smooth_sigma > 0:
         from scipy.ndimage import gaussian_filter1d
@@ -125,14 +102,7 @@ def emulate_video(clip: MotionClip, cfg: VideoNoiseConfig | None = None, seed: i
         pos = gaussian_filter1d(pos, cfg.smooth_sigma, axis=0, mode="nearest")
     # 7: dropped frames and occlusion bursts
     valid = c.valid.copy()
-    drop = rng.random(T) < cfg.drop_rate
-    t = 0
-    while t < T:
-        if rng.random() < cfg.burst_rate:
-            L = int(min(30, rng.geometric(1 / 10)))
-            drop[t : t + L] = True
-            t += L
-        t += 1
+    drop = _dropped_frames(rng, cfg, T)
     valid[drop] = False
     meta = dict(
         c.meta,
@@ -155,6 +125,58 @@ def emulate_video(clip: MotionClip, cfg: VideoNoiseConfig | None = None, seed: i
         origin=f"video_emulated:{c.origin}",
         meta=meta,
     )
+
+
+def _articulated_noise(rng, cfg: VideoNoiseConfig, pel: np.ndarray, cam: np.ndarray, K: int) -> np.ndarray:
+    """(T, K, 3) keypoint noise: AR(1) in time, σ across and up the image, depth_factor × σ along the viewing ray
+    (monocular depth is the worst-measured axis), 1.5 × σ on wrists, ankles and toes (motion blur), plus a constant
+    depth offset per keypoint."""
+    T = len(pel)
+    ray = pel - cam
+    ray[:, 2] = 0
+    depth = ray / np.linalg.norm(ray, axis=1, keepdims=True)  # (T, 3) horizontal viewing direction
+    lat = np.stack([-depth[:, 1], depth[:, 0], np.zeros(T)], -1)
+    up = np.array([0.0, 0.0, 1.0])
+    n = _ar_noise(rng, (T, K, 3), cfg.ar_rho, cfg.white_frac)
+    fast = np.zeros(K)
+    fast[[KP["l_ankle"], KP["r_ankle"], KP["l_toe"], KP["r_toe"], KP["l_wrist"], KP["r_wrist"]]] = 1.0
+    sig = cfg.sigma_xy * (1 + 0.5 * fast)[None, :, None]  # motion-blur inflation on fast segments
+    limb_off = rng.normal(0, cfg.limb_depth_offset, K)
+    return (
+        n[..., 0:1] * sig * lat[:, None]
+        + n[..., 1:2] * sig * up
+        + (n[..., 2:3] * sig * cfg.depth_factor + limb_off[None, :, None]) * depth[:, None]
+    )
+
+
+def _swap_legs(rng, cfg: VideoNoiseConfig, pos: np.ndarray) -> list[list[int]]:
+    """Swap the left and right leg keypoints of ``pos`` in place over random spans (a tracker's label swaps); returns
+    the spans [start, stop)."""
+    T = len(pos)
+    swaps = []
+    t = 0
+    while t < T:
+        if rng.random() < cfg.swap_rate:
+            L = int(rng.integers(cfg.swap_len[0], cfg.swap_len[1] + 1))
+            for a, b in LR_PAIRS[:5]:
+                pos[t : t + L, [a, b]] = pos[t : t + L, [b, a]]
+            swaps.append([t, min(T, t + L)])
+            t += L
+        t += 1
+    return swaps
+
+
+def _dropped_frames(rng, cfg: VideoNoiseConfig, T: int) -> np.ndarray:
+    """(T,) bool: frames the tracker lost, single drops at ``drop_rate`` and occlusion bursts (up to 30 frames)."""
+    drop = rng.random(T) < cfg.drop_rate
+    t = 0
+    while t < T:
+        if rng.random() < cfg.burst_rate:
+            L = int(min(30, rng.geometric(1 / 10)))
+            drop[t : t + L] = True
+            t += L
+        t += 1
+    return drop
 
 
 def _video_clip(request: ClipRequest) -> tuple[MotionClip, MotionClip]:

@@ -154,49 +154,12 @@ def scale_targets(clip: MotionClip, fps: float = 50.0, fix_swaps: bool = False) 
         ank_z = np.minimum(out[ok_leg, 2, 2], out[ok_leg, 3, 2])
     dz = TOE_HEIGHT - float(np.median(ank_z))
     out[:, :4, 2] += dz
-    for i in (
-        0,
-        1,
-    ):  # stance: the ankle target stays put at mid-stance, at the toe-pitch height
+    for i in (0, 1):  # stance: the ankle target stays put at mid-stance, at the toe-pitch height
         out[:, 2 + i] = _pin_stance(out[:, 2 + i], contact[:, i], ramp=max(1, int(round(0.06 * fps))))
     hipmid_s = s_leg * hipmid + np.array([0, 0, dz])
-    # upper body: torso, upper arm, forearm factors
     scales = {"s_leg": s_leg, "hip_width_shift_m": d_hip, "ground_shift_m": dz, "lr_swaps_repaired": n_swaps}
-    sh = [KP["l_shoulder"], KP["r_shoulder"]]
-    ok_sh = V[:, sh].all(1) & ok_leg
-    if ok_sh.sum() >= 3:
-        shmid = 0.5 * (P[:, sh[0]] + P[:, sh[1]])
-        s_torso = _DIGIT_TORSO / float(np.median(np.linalg.norm(shmid - hipmid, axis=1)[ok_sh]))
-        w_sh = float(np.median(np.linalg.norm(P[ok_sh, sh[0]] - P[ok_sh, sh[1]], axis=1))) * s_torso
-        d_sh = 0.5 * (_DIGIT_SHOULDER_W - w_sh)
-        scales.update(s_torso=s_torso, shoulder_width_shift_m=d_sh)
-        for side, sgn, (i_sh, i_el, i_wr) in (("l", 1.0, (4, 6, 8)), ("r", -1.0, (5, 7, 9))):
-            ps, pe, pw = P[:, KP[f"{side}_shoulder"]], P[:, KP[f"{side}_elbow"]], P[:, KP[f"{side}_wrist"]]
-            ok_e = V[:, KP[f"{side}_elbow"]] & V[:, KP[f"{side}_shoulder"]]
-            ok_w = ok_e & V[:, KP[f"{side}_wrist"]]
-            s_ua = (
-                _DIGIT_UPPER_ARM / float(np.median(np.linalg.norm(pe - ps, axis=1)[ok_e]))
-                if ok_e.sum() > 2
-                else 1
-            )
-            s_fa = (
-                _DIGIT_FOREARM / float(np.median(np.linalg.norm(pw - pe, axis=1)[ok_w]))
-                if ok_w.sum() > 2
-                else 1
-            )
-            scales[f"s_upper_arm_{side}"], scales[f"s_forearm_{side}"] = s_ua, s_fa
-            out[:, i_sh] = hipmid_s + s_torso * (ps - hipmid) + sgn * d_sh * lat
-            out[:, i_el] = out[:, i_sh] + s_ua * (pe - ps)
-            out[:, i_wr] = out[:, i_el] + s_fa * (pw - pe)
-            valid[:, i_sh] = ok_sh
-            valid[:, i_el] = ok_sh & ok_e
-            valid[:, i_wr] = ok_sh & ok_w
-    foot_yaw = np.zeros((c.n_frames, 2))
-    for i, s in enumerate("lr"):
-        d = fill_invalid(P[:, KP[f"{s}_toe"]] - P[:, KP[f"{s}_heel"]], V[:, KP[f"{s}_toe"]] & V[:, KP[f"{s}_heel"]])
-        fy = np.arctan2(d[:, 1], d[:, 0])
-        foot_yaw[:, i] = yaw + np.angle(np.exp(1j * (fy - yaw)))
-        foot_yaw[:, i] = _smooth(foot_yaw[:, i], 1.0)
+    _scale_arms(P, V, ok_leg, hipmid, hipmid_s, lat, out, valid, scales)
+    foot_yaw = _foot_yaw(P, V, yaw)
     return Targets(
         points=out,
         point_valid=valid,
@@ -205,6 +168,46 @@ def scale_targets(clip: MotionClip, fps: float = 50.0, fix_swaps: bool = False) 
         contact=np.asarray(contact, bool),
         scales={k: float(v) for k, v in scales.items()},
     )
+
+
+def _scale_arms(P, V, ok_leg, hipmid, hipmid_s, lat, out, valid, scales) -> None:
+    """The upper body's targets into ``out`` / ``valid`` (rows 4-9): the shoulders from the hip midpoint by the torso
+    factor, widened to the robot's shoulder width; elbows and wrists by per-side upper-arm and forearm factors (all
+    from median segment lengths over valid frames); the factors into ``scales``. Nothing without 3 frames of
+    valid shoulders."""
+    sh = [KP["l_shoulder"], KP["r_shoulder"]]
+    ok_sh = V[:, sh].all(1) & ok_leg
+    if ok_sh.sum() < 3:
+        return
+    shmid = 0.5 * (P[:, sh[0]] + P[:, sh[1]])
+    s_torso = _DIGIT_TORSO / float(np.median(np.linalg.norm(shmid - hipmid, axis=1)[ok_sh]))
+    w_sh = float(np.median(np.linalg.norm(P[ok_sh, sh[0]] - P[ok_sh, sh[1]], axis=1))) * s_torso
+    d_sh = 0.5 * (_DIGIT_SHOULDER_W - w_sh)
+    scales.update(s_torso=s_torso, shoulder_width_shift_m=d_sh)
+    for side, sgn, (i_sh, i_el, i_wr) in (("l", 1.0, (4, 6, 8)), ("r", -1.0, (5, 7, 9))):
+        ps, pe, pw = P[:, KP[f"{side}_shoulder"]], P[:, KP[f"{side}_elbow"]], P[:, KP[f"{side}_wrist"]]
+        ok_e = V[:, KP[f"{side}_elbow"]] & V[:, KP[f"{side}_shoulder"]]
+        ok_w = ok_e & V[:, KP[f"{side}_wrist"]]
+        s_ua = _DIGIT_UPPER_ARM / float(np.median(np.linalg.norm(pe - ps, axis=1)[ok_e])) if ok_e.sum() > 2 else 1
+        s_fa = _DIGIT_FOREARM / float(np.median(np.linalg.norm(pw - pe, axis=1)[ok_w])) if ok_w.sum() > 2 else 1
+        scales[f"s_upper_arm_{side}"], scales[f"s_forearm_{side}"] = s_ua, s_fa
+        out[:, i_sh] = hipmid_s + s_torso * (ps - hipmid) + sgn * d_sh * lat
+        out[:, i_el] = out[:, i_sh] + s_ua * (pe - ps)
+        out[:, i_wr] = out[:, i_el] + s_fa * (pw - pe)
+        valid[:, i_sh] = ok_sh
+        valid[:, i_el] = ok_sh & ok_e
+        valid[:, i_wr] = ok_sh & ok_w
+
+
+def _foot_yaw(P, V, yaw) -> np.ndarray:
+    """(n, 2) yaw of each foot (heel to toe, gaps filled), unwrapped next to the torso's and smoothed."""
+    foot_yaw = np.zeros((len(P), 2))
+    for i, s in enumerate("lr"):
+        d = fill_invalid(P[:, KP[f"{s}_toe"]] - P[:, KP[f"{s}_heel"]], V[:, KP[f"{s}_toe"]] & V[:, KP[f"{s}_heel"]])
+        fy = np.arctan2(d[:, 1], d[:, 0])
+        foot_yaw[:, i] = yaw + np.angle(np.exp(1j * (fy - yaw)))
+        foot_yaw[:, i] = _smooth(foot_yaw[:, i], 1.0)
+    return foot_yaw
 
 
 def time_scale_clip(clip: MotionClip, max_speed: float) -> tuple[MotionClip, float]:
