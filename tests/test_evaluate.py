@@ -95,6 +95,9 @@ def test_teacher_evaluation_on_two_tiny_episodes():
     s = res.summary(cfg.bootstrap)
     assert s["episodes"] == 2 and s["falls"] == 0 and s["fall_rate"] == 0.0
     assert s["tracking_error_ci95"][0] <= s["tracking_error_mean"] <= s["tracking_error_ci95"][1]
+    from ntp_lite.evaluate.metrics import SUMMARY_KEYS
+
+    assert tuple(s) == SUMMARY_KEYS  # the one list of summary keys (student_lever copies them by it)
 
 
 def test_cli_evaluate_teacher(tmp_path, capsys):

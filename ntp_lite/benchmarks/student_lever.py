@@ -48,6 +48,7 @@ import numpy as np
 from ntp_lite.config import ConfigError, override
 from ntp_lite.dagger import DaggerConfig
 from ntp_lite.evaluate import CommandFeedback, EvalConfig
+from ntp_lite.evaluate.metrics import SUMMARY_KEYS
 from ntp_lite.rollouts import RolloutConfig
 from ntp_lite.selection import SelectConfig
 from ntp_lite.train import TrainConfig
@@ -106,10 +107,7 @@ def run(spec: dict, out: Path, jobs: int = 2) -> dict:
     tr, ev, selected = res["train"], res["protocol"], res.get("select")
     episodes = pd.read_csv(ev["table"])
     fell = episodes["fell"].astype(bool).to_numpy()
-    metrics = {k: v for k, v in ev.items() if k in ("tracking_error_mean", "tracking_error_ci95", "fall_rate", "falls",
-                                                    "episodes", "achieved_vx_mean", "achieved_vy_mean",
-                                                    "achieved_yaw_rate_mean", "speed_response_slope",
-                                                    "speed_response_offset")}
+    metrics = {k: ev[k] for k in SUMMARY_KEYS}
     row = {"spec": spec, "data_falls": res["data"]["falls"], "data_kept": res["data"]["kept"],
            "val_prediction_error": tr["val_prediction_error"], "checkpoint": (selected or tr)["checkpoint"],
            **({} if selected is None else {"selection": {

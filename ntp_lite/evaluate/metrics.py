@@ -83,6 +83,11 @@ class EvalResult:
         return pd.DataFrame(rows)
 
 
+# The keys of an evaluation's summary (:meth:`EvalResult.summary`, the CLI's metrics), for readers that copy them.
+SUMMARY_KEYS = ("tracking_error_mean", "tracking_error_ci95", "fall_rate", "falls", "episodes", "achieved_vx_mean",
+                "achieved_vy_mean", "achieved_yaw_rate_mean", "speed_response_slope", "speed_response_offset")
+
+
 def _summary(t: pd.DataFrame, bootstrap: int, seed: int) -> dict:
     err = t["tracking_error"].to_numpy()
     lo, hi = bootstrap_ci(err, bootstrap, seed)
