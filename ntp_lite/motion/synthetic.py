@@ -663,17 +663,7 @@ def _standing(sub, T, dt, rng):
         out[:, KP[f"{s}_ankle"]] = ank
         out[:, KP[f"{s}_heel"]] = ank + np.array([-0.2 * sub.foot, 0, -sub.ankle_h])
         out[:, KP[f"{s}_toe"]] = ank + np.array([0.8 * sub.foot, 0, -sub.ankle_h])
-    for name in (
-        "spine",
-        "neck",
-        "head",
-        "l_shoulder",
-        "r_shoulder",
-        "l_elbow",
-        "r_elbow",
-        "l_wrist",
-        "r_wrist",
-    ):
+    for name in KEYPOINTS[KP["spine"]:]:  # the upper body: spine, neck, head, shoulders, elbows, wrists
         out[:, KP[name]] = body[:, KP[name]] + pelvis
     out[:, KP["pelvis"]] = pelvis
     return out, np.ones((T, 2), bool)
