@@ -37,7 +37,7 @@ from ntp_lite.config import (
     to_dict,
 )
 from ntp_lite.dataset import Episode, generate, open_dataset
-from ntp_lite.layout import ACTION_DIM
+from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import RobotConfig
 from ntp_lite.sim import DigitEnv, EnvConfig, run_lockstep
 from ntp_lite.teacher import Teacher, TeacherConfig
@@ -117,6 +117,11 @@ class RolloutConfig(Validated):
     # It is still counted as a fall; one that falls within this time of its start leaves nothing to keep and is
     # recorded as dropped
     keep_before_fall: float | None = param(None, ge=0, optional=True, unit="s")
+    # what the command field of the recorded observations holds: "command" (the env's filtered command, as the paper)
+    # or "effective" (opt-in, a DEPARTURE and a diagnostic): the same with the teacher's hidden state folded in
+    # (``Teacher.effective_command``: its speed integrator and heading error), so the student sees what the teacher's
+    # action depends on; its evaluation runs a shadow teacher to supply it (``evaluate.TeacherStatePolicy``)
+    command_channel: str = param("command", choices=("command", "effective"), added=True)
 
     def _cross_checks(self):
         for w in (self.warmup, *self.warmup_levels):
@@ -313,6 +318,8 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
 
     def after(k, stepped, infos):  # the teacher's label: its clean target (clipped as the env clips)
         nonlocal last_info
+        if cfg.command_channel == "effective":
+            obs_l[-1][OBS_FIELDS["command"]] = teacher.effective_command(cmd_l[-1], yaw_l[-1])
         u_l.append(policy.info["foothold"])
         st_l.append(policy.info["stance"])
         act_l.append(np.clip(policy.label, env.action_low, env.action_high))

@@ -156,6 +156,17 @@ class Teacher:
         self.phase = 0.0
         self.started = False  # the first tick decides the first step (first_step)
 
+    def effective_command(self, command, yaw: float) -> np.ndarray:
+        """``command`` (vx, vy, yaw rate) with the teacher's hidden state folded in: vx + integrator / velocity_gain
+        (the speed its footholds aim at), vy, and the yaw rate + the heading error to ψ* over one step period (the
+        turn its heading target asks for). The teacher's action depends on this state, which no window of the
+        observation shows; a student shown this command in place of the plain one (``RolloutConfig.command_channel =
+        "effective"``, opt-in) sees it (docs/research_log.md, "A student that sees the teacher's hidden state")."""
+        c = np.array(command, float)
+        c[0] += self.integ / self.cfg.velocity_gain
+        c[2] += ((self.psi_star - yaw + np.pi) % (2 * np.pi) - np.pi) / self.cfg.step_period
+        return c
+
     def _slew(self, command) -> np.ndarray:
         c = np.asarray(command, float)
         lim = np.array([self.cfg.slew_linear, self.cfg.slew_linear, self.cfg.slew_yaw]) * self.dt

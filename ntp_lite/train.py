@@ -232,8 +232,12 @@ def data_summary(datasets) -> list[dict]:
     out = []
     for ds in datasets:
         ntp = (getattr(ds, "info", None) or {}).get("ntp", {})
+        gen = ntp.get("config") or {}
         out.append({"dataset": Path(ds.root).name, "episodes": len(ds), "frames": ds.num_frames,
-                    "generator_config_hash": ntp.get("config_hash"), "seed": ntp.get("seed")})
+                    "generator_config_hash": ntp.get("config_hash"), "seed": ntp.get("seed"),
+                    # a student shown the teacher's effective commands needs that teacher beside it to walk
+                    **({"command_channel": "effective", "teacher": gen.get("teacher")}
+                       if gen.get("command_channel") == "effective" else {})})
     return out
 
 

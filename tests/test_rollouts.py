@@ -553,3 +553,36 @@ def test_notebooks_find_the_main_jobs_teacher_dataset_only_once_it_is_written(tm
     written = rollout_stage(cfg, tmp_path / "runs" / "tiny", seed=0, progress=False)["dataset"]
     assert main_job_dataset("tiny", "teacher", 0) == Path(written)
     assert main_job_dataset("tiny", "teacher", 1) is None  # another seed: another dataset
+
+
+def test_effective_command_channel_shows_the_teachers_hidden_state(tmp_path):
+    """command_channel="effective": the same episode (physics and labels bit for bit), its observations' command
+    field + the teacher's integrator / velocity_gain (vx) and heading error / step period (yaw rate); a student
+    trained on it is evaluated beside a shadow teacher that supplies the same, read from its checkpoint."""
+    from ntp_lite.config import override
+    from ntp_lite.evaluate import EvalConfig, StudentFactory, TeacherStatePolicy, evaluate
+    from ntp_lite.layout import OBS_FIELDS
+    from ntp_lite.train import TrainConfig, train
+
+    cfg = override(RolloutConfig.tiny(), {"env.episode_seconds": 2.0, "action_noise_levels": (0.02,),
+                                          "fixed_command": (0.6, 0.05, 0.3), "episodes": 2})
+    eff_cfg = override(cfg, {"command_channel": "effective"})
+    assert config_hash(override(cfg, {"command_channel": "command"})) == config_hash(cfg)  # an added field
+    env = DigitEnv(cfg.env)
+    plain, _ = run_episode(env, cfg, 3)
+    eff, _ = run_episode(env, eff_cfg, 3)
+    np.testing.assert_array_equal(plain.base_pos, eff.base_pos)
+    np.testing.assert_array_equal(plain.episode.action, eff.episode.action)
+    cmd = OBS_FIELDS["command"]
+    d = eff.episode.obs[:, cmd].astype(float) - plain.episode.obs[:, cmd]
+    rest = np.ones(eff.episode.obs.shape[1], bool)
+    rest[cmd] = False
+    np.testing.assert_array_equal(eff.episode.obs[:, rest], plain.episode.obs[:, rest])
+    assert np.all(d[:, 1] == 0) and np.abs(d[:, 0]).max() > 1e-3 and np.abs(d[:, 2]).max() > 1e-3
+    # a student trained on it walks beside the data's teacher
+    rollout(eff_cfg, tmp_path / "data", seed=0, progress=False)
+    ckpt = train(TrainConfig.tiny(), [open_dataset(tmp_path / "data")], tmp_path / "run").checkpoint
+    policy = StudentFactory(ckpt)()
+    assert isinstance(policy, TeacherStatePolicy) and policy.config == cfg.teacher  # the data's teacher
+    res = evaluate(StudentFactory(ckpt), EvalConfig.tiny(), seed=0)
+    assert len(res.errors) == EvalConfig.tiny().episodes and np.isfinite(res.errors).all()

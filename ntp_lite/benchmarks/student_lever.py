@@ -11,6 +11,8 @@ A row is a JSON spec; every field is optional (defaults: the default preset):
 * ``commands``: ``CommandRange`` overrides of the teacher's command distribution, e.g. ``{"std": [0.4, 0.1, 0.4]}``;
 * ``command_changes``: extra command draws per episode at random times (piecewise-constant commands);
 * ``keep_before_fall``: keep each fallen episode up to this many seconds before its fall instead of dropping it;
+* ``command_channel``: ``"effective"`` records the teacher's hidden state in the observations' command field
+  (``RolloutConfig.command_channel``); the student is then evaluated beside a shadow teacher that supplies it;
 * ``train``: ``TrainConfig`` overrides, e.g. ``{"steps": 8000, "action_input_noise": 0.3}``;
 * ``context``: the model's context K;
 * ``dagger``: ``{"rounds": N, "episodes": M}`` adds N DAgger rounds (``ntp_lite.dagger``, departs from the paper)
@@ -60,7 +62,8 @@ def configs(spec: dict) -> tuple[RolloutConfig, TrainConfig, EvalConfig, Command
     base = RolloutConfig.default()
     named = {"episodes": "episodes", "noise": "action_noise_levels", "warmups": "warmup_levels",
              "pushes": "push_probability", "perturbed_starts": "perturbed_start_fraction",
-             "command_changes": "command_changes", "keep_before_fall": "keep_before_fall"}
+             "command_changes": "command_changes", "keep_before_fall": "keep_before_fall",
+             "command_channel": "command_channel"}
     cfg = override(base, {"teacher": spec.get("teacher", {}), "commands": spec.get("commands", {}),
                           **{path: spec[key] for key, path in named.items() if key in spec}})
     tcfg = override(TrainConfig.default(), spec.get("train", {}))

@@ -58,6 +58,7 @@ from ntp_lite.evaluate.policies import (  # noqa: F401
     Policy,
     StudentFactory,
     TeacherPolicy,
+    TeacherStatePolicy,
     bind,
     ramp,
     teacher_factory,

@@ -10,7 +10,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ntp_lite.config import Validated, param
+from ntp_lite.config import Validated, override, param
 from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import OBS_FIELDS
 from ntp_lite.rollouts import CommandRange
@@ -169,6 +169,51 @@ class FeedbackPolicy:
 
 
 
+class TeacherStatePolicy:
+    """A student trained on the teacher's effective commands (``RolloutConfig.command_channel = "effective"``, opt-in,
+    a diagnostic): a shadow teacher per env, stepping along the robot, adds its hidden state (speed integrator,
+    heading error to ψ*) to the command field of the student's observations as the data did
+    (``Teacher.effective_command``); the student's own commands still come from the episode."""
+
+    def __init__(self, inner: Policy, config: TeacherConfig):
+        self.inner, self.config = inner, config
+        self.envs: list[DigitEnv] = []
+
+    def bind(self, envs):
+        self.envs = list(envs)
+        bind(self.inner, envs)
+
+    def reset(self, n):
+        if n != len(self.envs):
+            raise ValueError(f"TeacherStatePolicy.reset: {n} episodes but {len(self.envs)} bound envs")
+        self.teachers = [Teacher(e.model, self.config, e.config.control_dt) for e in self.envs]
+        for t, e in zip(self.teachers, self.envs, strict=True):
+            t.reset(e.data)
+        self.inner.reset(n)
+
+    def act(self, obs):
+        obs = np.array(obs, np.float32, copy=True)
+        for i, (t, e) in enumerate(zip(self.teachers, self.envs, strict=True)):
+            t.act(e.data, e.command)  # advances its clock, integrator and ψ* on the robot's own motion
+            hidden = t.effective_command(e.command, float(yaw_of(e.data.qpos[3:7]))) - e.command
+            obs[i, OBS_FIELDS["command"]] += hidden.astype(np.float32)
+        return self.inner.act(obs)
+
+    def keep(self, mask):
+        self.inner.keep(mask)
+        self.teachers = [t for t, k in zip(self.teachers, mask, strict=True) if k]
+        self.envs = [e for e, k in zip(self.envs, mask, strict=True) if k]
+
+
+def teacher_state_of(meta: dict) -> TeacherConfig | None:
+    """The data teacher a checkpoint's student must walk beside (its training data recorded the teacher's effective
+    commands: :class:`TeacherStatePolicy`), from the checkpoint's metadata; None for a plain student."""
+    for d in meta.get("data") or ():
+        if d.get("command_channel") == "effective":
+            return override(TeacherConfig(), d.get("teacher") or {})
+    return None
+
+
 def teacher_factory():
     return TeacherPolicy()
 
@@ -180,7 +225,12 @@ class StudentFactory:
         self.checkpoint, self.symmetric, self.feedback = str(checkpoint), bool(symmetric), feedback
 
     def __call__(self):
+        from ntp_lite.checkpoint import load_checkpoint
         from ntp_lite.policy import StudentPolicy
 
-        policy = StudentPolicy.from_checkpoint(self.checkpoint, symmetric=self.symmetric)
+        model, normalizer, meta = load_checkpoint(self.checkpoint)
+        policy = StudentPolicy(model, normalizer, symmetric=self.symmetric)
+        teacher = teacher_state_of(meta)
+        if teacher is not None:
+            policy = TeacherStatePolicy(policy, teacher)
         return policy if self.feedback is None else FeedbackPolicy(policy, self.feedback)
