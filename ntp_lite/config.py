@@ -160,7 +160,7 @@ def to_dict(cfg: Any) -> Any:
     it holds its default, so the configs, hashes and artifacts made before it was added stay what they were."""
     if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
         return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)
-                if not (f.metadata.get("added") and getattr(cfg, f.name) == f.default)}
+                if not (f.metadata.get("added") and getattr(cfg, f.name) == _default(f))}
     if isinstance(cfg, (list, tuple)):
         return [to_dict(v) for v in cfg]
     if isinstance(cfg, dict):
@@ -170,6 +170,11 @@ def to_dict(cfg: Any) -> Any:
     if hasattr(cfg, "item") and callable(cfg.item):  # numpy scalars
         return cfg.item()
     return cfg
+
+
+def _default(f: dataclasses.Field) -> Any:
+    """A field's default value (its factory's product for a nested config)."""
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
 
 
 def _jsonish(v: Any) -> Any:

@@ -303,3 +303,17 @@ def test_clip_validation():
         M.MotionClip(pos=np.zeros((5, 3, 3)), names=["pelvis", "l_hip"], valid=np.ones((5, 2), bool), fps=30)
     with pytest.raises(M.MotionError, match="names"):
         M.MotionClip(pos=np.zeros((5, 1, 3)), names=["nose"], valid=np.ones((5, 1), bool), fps=30)
+
+
+def test_generated_gaits_follow_the_requested_distribution():
+    """ClipRequest.gait (RetargetRunConfig.gait): the synthetic source draws its gait from it, e.g. at robot speeds."""
+    from ntp_lite.config import override
+    from ntp_lite.retarget.stage import RetargetRunConfig
+
+    slow = M.GaitConfig(kinds=("forward",), kind_weights=(1.0,), walk_speed=(0.4, 0.5))
+    for seed in (0, 1, 2):
+        c, _ = M.clip_for("synthetic", M.ClipRequest(seed, 4.0, gait=slow))
+        pel = c.get("pelvis")
+        speed = np.linalg.norm(pel[-1, :2] - pel[0, :2]) / (c.n_frames / c.fps)
+        assert 0.3 < speed < 0.6, speed
+    assert override(RetargetRunConfig(), {"gait": {"walk_speed": [0.4, 0.5]}}).gait.walk_speed == (0.4, 0.5)

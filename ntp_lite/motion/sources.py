@@ -19,13 +19,15 @@ from ntp_lite.motion.clip import MotionClip
 @dataclass(frozen=True)
 class ClipRequest:
     """What a run asks a source for: episode ``seed``, clip length [s], the clip's position ``index`` in the run,
-    and for file sources the file and whether a pickle may be loaded."""
+    for file sources the file and whether a pickle may be loaded, and for generated gaits (synthetic, video) the
+    :class:`ntp_lite.motion.synthetic.GaitConfig` to draw them from (None: its defaults)."""
 
     seed: int
     seconds: float
     index: int = 0
     path: str | None = None
     trusted: bool = False
+    gait: object | None = None
 
 
 @dataclass(frozen=True)

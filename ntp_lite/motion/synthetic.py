@@ -670,8 +670,9 @@ def _standing(sub, T, dt, rng):
 
 
 def gait_clip(request: ClipRequest) -> tuple[MotionClip, None]:
-    """The ``synthetic`` source: one default-distribution gait of ``request.seconds`` for ``request.seed``."""
-    cfg = dataclasses.replace(GaitConfig.default(), duration_s=request.seconds)
+    """The ``synthetic`` source: one gait of ``request.seconds`` for ``request.seed``, drawn from ``request.gait``
+    (None: the default distribution)."""
+    cfg = dataclasses.replace(request.gait or GaitConfig.default(), duration_s=request.seconds)
     return synthesize_gait(cfg, seed=request.seed), None
 
 

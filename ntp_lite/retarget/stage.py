@@ -22,7 +22,7 @@ from ntp_lite.config import (
     to_dict,
 )
 from ntp_lite.layout import ACTION_DIM
-from ntp_lite.motion import SOURCES, ClipRequest, MotionClip, MotionError, clip_for, get_source
+from ntp_lite.motion import SOURCES, ClipRequest, GaitConfig, MotionClip, MotionError, clip_for, get_source
 from ntp_lite.retarget.observe import observations
 from ntp_lite.retarget.solver import RetargetConfig, Retargeter
 from ntp_lite.retarget.targets import RetargetError, scale_targets
@@ -40,12 +40,17 @@ class RetargetRunConfig(Presets):
     clip_seconds: float = param(10.0, ge=1, le=120, unit="s")
     shard_size: int = param(8, ge=1, integer=True)
     retarget: RetargetConfig = dataclasses.field(default_factory=RetargetConfig)
+    # the distribution generated gaits (synthetic, video) are drawn from (GaitConfig's defaults: human walking
+    # 0.3-1.6 m/s and running 2.2-3.0 m/s, faster than the robot's teacher walks)
+    gait: GaitConfig = dataclasses.field(default_factory=GaitConfig.default, metadata={"added": True})
 
     def _cross_checks(self):
         if self.source not in SOURCES:  # the registry fills at import, so the check is not declared
             raise ConfigError(
                 f"RetargetRunConfig.source: unknown source {self.source!r}; expected one of {tuple(SOURCES)}"
             )
+        if not isinstance(self.gait, GaitConfig):
+            raise ConfigError(f"RetargetRunConfig.gait: expected a GaitConfig, got {type(self.gait).__name__}")
 
     @classmethod
     def tiny(cls) -> RetargetRunConfig:
@@ -154,7 +159,8 @@ class _ClipJob:
 
             order = [episode_seed(self.base_seed, i) for i in range(self.run_cfg.clips)]
             index = order.index(int(seed)) if int(seed) in order else 0
-        request = ClipRequest(int(seed) % (2**31), self.run_cfg.clip_seconds, index, self.path, self.trusted)
+        request = ClipRequest(int(seed) % (2**31), self.run_cfg.clip_seconds, index, self.path, self.trusted,
+                              self.run_cfg.gait)
         clip, clean = clip_for(self.run_cfg.source, request)
         ep, rec = make_episode_from(self._rt, clip, self.run_cfg.source, seed, clean)
         atomic_write_text(self.log_dir / f"clip-{seed}.json", json.dumps(rec, sort_keys=True) + "\n")
