@@ -4,6 +4,14 @@ Every stage owns a frozen dataclass config with three presets: ``tiny()`` (tests
 ``pytest --nbmake``), ``default()`` (the README's main job) and ``paper()`` (the paper's studies at the largest
 scale the machine allows). :func:`for_preset` picks one by name; :func:`preset_name` resolves the name a run
 should use, reading ``NTP_LITE_TINY`` in exactly one place.
+
+One override dialect (:func:`override`: field names or dotted paths, nested dicts, JSON lists as tuples) serves a
+recipe in every form: ``--set PATH=VALUE`` on every stage's command line, the JSON specs of the lever rows and the
+Python dicts of the studies, so a recipe is data that hashes the same whichever form wrote it. The command line is
+argparse with this dialect rather than a dataclass-to-CLI library (tyro, draccus, simple-parsing were weighed):
+those derive one flag per nested field (``--teacher.hurry-after-steps``), a second spelling of every path beside
+the JSON specs', and they would parse what :class:`Validated` already checks (each field's bound and unit live in
+:func:`param`, once).
 """
 
 from __future__ import annotations
