@@ -95,7 +95,12 @@ def run(cfg: TrainConfig, datasets, workdir: str | Path, dcfg: DaggerConfig | No
     """
     dcfg = dcfg or DaggerConfig()
     workdir = Path(workdir)
-    data = list(datasets)
+    data = list(open_data(datasets))
+    for ds in data:  # its student rollouts would show the student the plain command it was not trained on
+        gen = ((getattr(ds, "info", None) or {}).get("ntp") or {}).get("config") or {}
+        if gen.get("command_channel") == "effective":
+            raise ConfigError(f"{ds.root}: command_channel 'effective' data (the teacher's hidden state in the command "
+                              "field) cannot seed DAgger")
     result = train(cfg, data, workdir / "round0" / "train", progress=progress)
     rows = [{"round": 0, "checkpoint": result.checkpoint, "val_prediction_error": result.val_prediction_error}]
     for r in range(1, dcfg.rounds + 1):
