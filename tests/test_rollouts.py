@@ -586,3 +586,10 @@ def test_effective_command_channel_shows_the_teachers_hidden_state(tmp_path):
     assert isinstance(policy, TeacherStatePolicy) and policy.config == cfg.teacher  # the data's teacher
     res = evaluate(StudentFactory(ckpt), EvalConfig.tiny(), seed=0)
     assert len(res.errors) == EvalConfig.tiny().episodes and np.isfinite(res.errors).all()
+    from ntp_lite import dagger
+
+    with pytest.raises(ConfigError, match="data.*cannot seed DAgger"):
+        dagger.run(TrainConfig.tiny(), [tmp_path / "data"], tmp_path / "dagger")
+    assert not (tmp_path / "dagger").exists()
+    with pytest.raises(ConfigError, match="command_channel"):
+        override(cfg, {"command_channel": "hidden"})
