@@ -25,7 +25,16 @@ from ntp_lite.config import ConfigError, Presets, config_hash, for_preset, param
 from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
-from ntp_lite.train import TrainConfig, TrainResult, config_from_args, data_id, open_data, train, with_seed
+from ntp_lite.train import (
+    TrainConfig,
+    TrainResult,
+    config_from_args,
+    data_id,
+    generator_config,
+    open_data,
+    train,
+    with_seed,
+)
 from ntp_lite.train import add_cli_arguments as add_training_arguments
 from ntp_lite.train import run as run_training
 
@@ -97,8 +106,7 @@ def run(cfg: TrainConfig, datasets, workdir: str | Path, dcfg: DaggerConfig | No
     workdir = Path(workdir)
     data = list(open_data(datasets))
     for ds in data:  # its student rollouts would show the student the plain command it was not trained on
-        gen = ((getattr(ds, "info", None) or {}).get("ntp") or {}).get("config") or {}
-        if gen.get("command_channel") == "effective":
+        if generator_config(ds).get("command_channel") == "effective":
             raise ConfigError(f"{ds.root}: command_channel 'effective' data (the teacher's hidden state in the command "
                               "field) cannot seed DAgger")
     result = train(cfg, data, workdir / "round0" / "train", progress=progress)

@@ -227,12 +227,17 @@ def split_episodes(datasets, cfg: TrainConfig) -> tuple[list, list, str]:
     return train, [episodes[i] for i in val], source
 
 
+def generator_config(ds) -> dict:
+    """The config that generated a dataset (``info.json["ntp"]["config"]``), {} where it has none."""
+    return ((getattr(ds, "info", None) or {}).get("ntp") or {}).get("config") or {}
+
+
 def data_summary(datasets) -> list[dict]:
     """What a checkpoint was trained on, portable (folder names, not paths): stored in its metadata as ``data``."""
     out = []
     for ds in datasets:
         ntp = (getattr(ds, "info", None) or {}).get("ntp", {})
-        gen = ntp.get("config") or {}
+        gen = generator_config(ds)
         out.append({"dataset": Path(ds.root).name, "episodes": len(ds), "frames": ds.num_frames,
                     "generator_config_hash": ntp.get("config_hash"), "seed": ntp.get("seed"),
                     # a student shown the teacher's effective commands needs that teacher beside it to walk

@@ -171,38 +171,33 @@ class FeedbackPolicy:
 
 class TeacherStatePolicy:
     """A student trained on the teacher's effective commands (``RolloutConfig.command_channel = "effective"``, opt-in,
-    a diagnostic): a shadow teacher per env, stepping along the robot, adds its hidden state (speed integrator,
-    heading error to ψ*) to the command field of the student's observations as the data did
+    a diagnostic): a shadow teacher per env (a :class:`TeacherPolicy`, stepping along the robot) adds its hidden
+    state (speed integrator, heading error to ψ*) to the command field of the student's observations as the data did
     (``Teacher.effective_command``); the student's own commands still come from the episode."""
 
     def __init__(self, inner: Policy, config: TeacherConfig):
         self.inner, self.config = inner, config
-        self.envs: list[DigitEnv] = []
+        self.shadow = TeacherPolicy(config)
 
     def bind(self, envs):
-        self.envs = list(envs)
+        self.shadow.bind(envs)
         bind(self.inner, envs)
 
     def reset(self, n):
-        if n != len(self.envs):
-            raise ValueError(f"TeacherStatePolicy.reset: {n} episodes but {len(self.envs)} bound envs")
-        self.teachers = [Teacher(e.model, self.config, e.config.control_dt) for e in self.envs]
-        for t, e in zip(self.teachers, self.envs, strict=True):
-            t.reset(e.data)
+        self.shadow.reset(n)
         self.inner.reset(n)
 
     def act(self, obs):
         obs = np.array(obs, np.float32, copy=True)
-        for i, (t, e) in enumerate(zip(self.teachers, self.envs, strict=True)):
-            t.act(e.data, e.command)  # advances its clock, integrator and ψ* on the robot's own motion
+        self.shadow.act(obs)  # advances each teacher's clock, integrator and ψ* on the robot's own motion
+        for i, (t, e) in enumerate(zip(self.shadow.teachers, self.shadow.envs, strict=True)):
             hidden = t.effective_command(e.command, float(yaw_of(e.data.qpos[3:7]))) - e.command
             obs[i, OBS_FIELDS["command"]] += hidden.astype(np.float32)
         return self.inner.act(obs)
 
     def keep(self, mask):
         self.inner.keep(mask)
-        self.teachers = [t for t, k in zip(self.teachers, mask, strict=True) if k]
-        self.envs = [e for e, k in zip(self.envs, mask, strict=True) if k]
+        self.shadow.keep(mask)
 
 
 def teacher_state_of(meta: dict) -> TeacherConfig | None:
