@@ -19,11 +19,13 @@ from ntp_lite.pipeline import Result, Step
 
 SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  # beyond the protocol
 # The student the main job trains, evaluates and can ship (``StudentPolicy.pretrained()``): the kit's recipe. Teacher
-# data only, and Gaussian noise (std 0.3, normalised) on the previous-action inputs while training. DEPARTURE from
-# the paper, labelled: the input noise is a kit regulariser and the paper also trains on the action-free data
-# (model-based and retargeted). The paper's own recipe, which falls here, is ``python -m ntp_lite study
-# action_free``'s "complete + observation-only" row (docs/research_log.md has both measured).
-STUDENT = (("teacher_rollouts",), {"action_input_noise": 0.3})
+# data only; Gaussian noise (std 0.3, normalised) on the previous-action inputs while training; the cosine learning
+# rate decayed to zero; and of the run's last weights (every 250 steps from step 3,000, and the final ones), the ones
+# closed-loop selection chooses on 100 validation episodes inside the command-feedback loop (``ntp_lite.selection``).
+# DEPARTURES from the paper, labelled: the input noise, the schedule's floor and the selection are kit levers, and the
+# paper also trains on the action-free data (model-based and retargeted). The paper's own recipe, which falls here, is
+# ``python -m ntp_lite study action_free``'s "complete + observation-only" row (docs/research_log.md has both measured).
+STUDENT = (("teacher_rollouts",), {"action_input_noise": 0.3, "min_lr_ratio": 0.0, "keep_checkpoints": 4})
 #: ``TrainConfig`` overrides of the two recipes notebook 05 trains: the kit's (``STUDENT``) and the paper's (all data)
 RECIPES = {"kit": STUDENT[1], "paper": {}}
 
@@ -31,12 +33,13 @@ RECIPES = {"kit": STUDENT[1], "paper": {}}
 def plan(preset: str) -> list[Step]:
     """The main job's recipe: every stage with the preset's config, in pipeline order, as
     ``python -m ntp_lite STAGE --preset P --seed S --out DIR`` runs it (:mod:`ntp_lite.pipeline`)."""
-    from ntp_lite import evaluate, robot, rollouts, train  # the stages load torch / MuJoCo: imported when planned
+    from ntp_lite import evaluate, robot, rollouts, selection, train  # the stages load torch / MuJoCo: when planned
     from ntp_lite.retarget import stage as retarget
 
     ecfg = for_preset(evaluate.EvalConfig, preset)
     rcfg = for_preset(retarget.RetargetRunConfig, preset)
-    student = Result("train", "checkpoint")
+    loop = evaluate.CommandFeedback()
+    student = Result("select", "checkpoint")
 
     def evaluation(key, policy, scenario="protocol", **inputs):
         return Step(key, "evaluate", ecfg, {"policy": policy, "scenario": scenario, **inputs})
@@ -51,9 +54,11 @@ def plan(preset: str) -> list[Step]:
         evaluation("evaluate_teacher", "teacher"),
         Step("train", "train", for_preset(train.TrainConfig, preset).replace(**overrides),
              {"data": [Result(k, "dataset") for k in data]}),
+        Step("select", "select", dataclasses.replace(for_preset(selection.SelectConfig, preset), feedback=loop),
+             {"checkpoints": [Result("train", "workdir")]}),
         evaluation("evaluate_student", student),
         # the same student inside the command-feedback loop (a departure, labelled in its row of the report)
-        evaluation("evaluate_student_feedback", student, feedback=evaluate.CommandFeedback()),
+        evaluation("evaluate_student_feedback", student, feedback=loop),
         *(evaluation(f"scenario_{sc}_{who}", "teacher" if who == "teacher" else student, sc)
           for sc in SCENARIOS for who in ("teacher", "student")),
     ]
@@ -88,10 +93,13 @@ _ROWS = [
      "≤ 3 (kit target)"),
     ("retarget_video", "kept_fraction", "video stream: fraction kept by the cost filter", "low-cost subset"),
     ("train", "val_prediction_error", "student: prediction error on held-out teacher episodes", "—"),
+    ("select", "step", "student: the training step whose weights selection chose (in the loop, 100 validation "
+     "episodes)", "— (kit lever)"),
+    ("select", "validation_falls", "student: falls of the chosen weights on the validation episodes", "—"),
     ("evaluate_teacher", "tracking_error_mean", "teacher tracking error [m]", "RL teacher: worse than student"),
     ("evaluate_teacher", "fall_rate", "teacher fall rate (protocol)", "—"),
     ("evaluate_student", "tracking_error_mean", "student tracking error [m] (kit recipe: teacher data, "
-     "input-action noise 0.3 — a departure)", "0.299 (align, concat)"),
+     "input-action noise 0.3, LR to zero, selection — departures)", "0.299 (align, concat)"),
     ("evaluate_student", "fall_rate", "student fall rate (protocol)", "—"),
     ("evaluate_student_feedback", "tracking_error_mean", "the same student with command feedback [m] (its command "
      "corrected by its measured path error — a departure)", "0.299 (no feedback)"),

@@ -16,11 +16,13 @@ final weights fell in 10 of 100 validation episodes at 0.41 m while its weights 
 ``VALIDATION_SEED + seed``, never the commands a protocol evaluation at seed 0 … 999,999 uses, so the protocol
 numbers of the chosen weights are measured on commands the choice did not see.
 
-Opt-in, and not in the main job's recipe (a kit tool; the paper does not say how its checkpoint was chosen): on
-the default preset it trades tracking for falls rather than finding weights that meet both of the kit's targets
-(the weights it chooses fall less but track worse than the final ones: research log, "Checkpoint selection"). Also a
-measuring instrument: every candidate's validation numbers, and each episode's achieved velocities in its
-evaluation folder, show how much weights a few hundred steps apart differ.
+In the main job's recipe (``reproduce.STUDENT``: the last 4 checkpoints and the final weights, each candidate
+evaluated inside the command-feedback loop the student walks in), a departure: the paper does not say how its
+checkpoint was chosen. Alone, without the learning rate decayed to zero, it traded tracking for falls rather than
+finding weights that meet both of the kit's targets; with that schedule and inside the loop it removes most of what
+is left of the seed spread (research log, "The recipe at every seed"). Also a measuring instrument: every
+candidate's validation numbers, and each episode's achieved velocities in its evaluation folder, show how much
+weights a few hundred steps apart differ.
 """
 
 from __future__ import annotations

@@ -60,8 +60,8 @@ def ship(checkpoint: str | Path, evaluation: str | Path | dict | None = None) ->
 def add_cli_arguments(parser) -> None:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--checkpoint", help="model.safetensors (or its train-* folder) to ship")
-    which.add_argument("--results", help="a `reproduce` run's results.json: ship its student (`train`) with its "
-                                         "protocol evaluation (`evaluate_student`)")
+    which.add_argument("--results", help="a `reproduce` run's results.json: ship its student (the weights `select` "
+                                         "chose) with its protocol evaluation (`evaluate_student`)")
     parser.add_argument("--evaluation", default=None,
                         help="with --checkpoint: file holding the JSON line of `ntp_lite evaluate --policy CKPT`")
 
@@ -72,10 +72,10 @@ def ship_results(results: str | Path) -> dict:
         r = json.loads(Path(results).read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{results}: not a readable `reproduce` results.json ({e})") from None
-    for key, field in (("train", "checkpoint"), ("evaluate_student", "tracking_error_mean")):
+    for key, field in (("select", "checkpoint"), ("evaluate_student", "tracking_error_mean")):
         if field not in r.get(key, {}):
             raise CheckpointError(f"{results}: field {key}.{field} is missing (has the run reached that stage?)")
-    return ship(r["train"]["checkpoint"], r["evaluate_student"])
+    return ship(r["select"]["checkpoint"], r["evaluate_student"])
 
 
 def run_cli(args) -> dict:

@@ -236,6 +236,7 @@ def test_model_card_shipped_block_matches_the_shipped_weights():
     for k, v in shipped["train"].items():
         assert meta["train_config"][k] == v, k
     assert shipped["data_episodes"] == sum(d["episodes"] for d in meta["data"])
+    assert shipped["selected_step"] == meta["step"] == record["step"]  # the weights selection chose, not the last
     m = record["measured"]
     assert shipped["measured"]["episodes"] == m["episodes"] and shipped["measured"]["falls"] == m["falls"]
     assert shipped["measured"]["tracking_error_mean"] == pytest.approx(m["tracking_error_mean"], abs=5e-4)

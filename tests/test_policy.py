@@ -178,12 +178,12 @@ def test_ship_a_reproduce_run_from_its_results(tmp_path, normalizer, shipped_her
                            config_hash(cfg))
     measured = {"tracking_error_mean": 0.4, "tracking_error_ci95": [0.3, 0.5], "falls": 1, "episodes": 4}
     results = tmp_path / "results.json"
-    results.write_text(json.dumps({"train": {"checkpoint": str(ckpt)},
-                                   "evaluate_student": measured}))
+    results.write_text(json.dumps({"train": {"checkpoint": "not/the/chosen.safetensors"},
+                                   "select": {"checkpoint": str(ckpt)}, "evaluate_student": measured}))
     out = shipped_here.ship_results(results)
     assert out["measured"] == measured and shipped_here.PRETRAINED_WEIGHTS.read_bytes() == Path(ckpt).read_bytes()
     before = shipped_here.PRETRAINED_WEIGHTS.read_bytes()
-    results.write_text(json.dumps({"train": {"checkpoint": str(ckpt)}}))  # stopped before its evaluation
+    results.write_text(json.dumps({"select": {"checkpoint": str(ckpt)}}))  # stopped before its evaluation
     with pytest.raises(CheckpointError, match="results.json: field evaluate_student.tracking_error_mean"):
         shipped_here.ship_results(results)
     results.write_text("{not json")

@@ -18,6 +18,12 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
     # one student, the kit's recipe: teacher data, input-action noise (the paper's recipe is a study row)
     kit = load_checkpoint(results["train"]["checkpoint"])[2]
     assert kit["train_config"]["action_input_noise"] == 0.3 and len(kit["data"]) == 1
+    assert kit["train_config"]["min_lr_ratio"] == 0.0
+    # the student evaluated is the one selection chose inside the loop, among the run's kept and final weights
+    sel = results["select"]
+    assert len(sel["candidates"]) == len(results["train"]["kept"]) + 1 >= 2
+    assert sel["checkpoint"] in [c["checkpoint"] for c in sel["candidates"]]
+    assert results["evaluate_student"]["policy"] == sel["checkpoint"]
     assert results["evaluate_student"]["episodes"] == results["evaluate_teacher"]["episodes"] > 0
     # the same student inside the command-feedback loop, on the same commands, labelled as such
     fb = results["evaluate_student_feedback"]
