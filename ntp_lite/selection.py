@@ -18,11 +18,10 @@ numbers of the chosen weights are measured on commands the choice did not see.
 
 In the main job's recipe (``reproduce.STUDENT``: the last 4 checkpoints and the final weights, each candidate
 evaluated inside the command-feedback loop the student walks in), a departure: the paper does not say how its
-checkpoint was chosen. Alone, without the learning rate decayed to zero, it traded tracking for falls rather than
-finding weights that meet both of the kit's targets; with that schedule and inside the loop it removes most of what
-is left of the seed spread (research log, "The recipe at every seed"). Also a measuring instrument: every
-candidate's validation numbers, and each episode's achieved velocities in its evaluation folder, show how much
-weights a few hundred steps apart differ.
+checkpoint was chosen. The recipe pairs it with the learning rate decayed to zero; each alone left a run that fell
+(research log, "Checkpoint selection", "The recipe at every seed"). Also a measuring instrument: every candidate's
+validation numbers, and each episode's achieved velocities in its evaluation folder, show how much weights a few
+hundred steps apart differ.
 """
 
 from __future__ import annotations
