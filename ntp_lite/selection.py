@@ -18,10 +18,10 @@ numbers of the chosen weights are measured on commands the choice did not see.
 
 In the main job's recipe (``reproduce.STUDENT``: the last 4 checkpoints and the final weights, each candidate
 evaluated inside the command-feedback loop the student walks in), a departure: the paper does not say how its
-checkpoint was chosen. The recipe pairs it with the learning rate decayed to zero; each alone missed a target at some runs
-(research log, "Checkpoint selection", "The recipe at every seed"). Also a measuring instrument: every candidate's
-validation numbers, and each episode's achieved velocities in its evaluation folder, show how much weights a few
-hundred steps apart differ.
+checkpoint was chosen. The recipe pairs it with the learning rate decayed to zero; each alone missed a target at
+some runs (research log, "Checkpoint selection", "The recipe at every seed"). Also a measuring instrument: every
+candidate's validation numbers, and each episode's achieved velocities in its evaluation folder, show how much
+weights a few hundred steps apart differ.
 """
 
 from __future__ import annotations
