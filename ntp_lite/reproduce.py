@@ -47,8 +47,9 @@ def plan(preset: str) -> list[Step]:
     data, overrides = STUDENT
     return [
         Step("robot", "robot", robot.RobotConfig.default()),
-        *(Step(f"{src}_rollouts", "rollout", rollouts.RolloutConfig.for_source(src, preset))
-          for src in ("teacher", "model_based")),
+        # the teacher's episodes only: the model-based (observation-only) episodes are the paper's recipe's data,
+        # which ``study action_free`` builds
+        Step("teacher_rollouts", "rollout", rollouts.RolloutConfig.for_source("teacher", preset)),
         *(Step(f"retarget_{src}", "retarget", dataclasses.replace(rcfg, source=src))
           for src in ("synthetic", "deepmimic", "video")),
         evaluation("evaluate_teacher", "teacher"),
@@ -84,7 +85,6 @@ _ROWS = [
     ("teacher_rollouts", "fall_rate", "teacher rollouts: fall rate", "— (RL policy)"),
     ("teacher_rollouts", "mean_velocity_error", "teacher rollouts: velocity error [m/s]", "—"),
     ("teacher_rollouts", "episodes_per_hour", "teacher rollouts: episodes / hour", "—"),
-    ("model_based_rollouts", "fall_rate", "model-based rollouts: fall rate", "—"),
     ("retarget_synthetic", "mean_keypoint_error_cm_kept", "synthetic retarget: keypoint error [cm]", "—"),
     ("retarget_deepmimic", "mean_keypoint_error_cm_kept", "DeepMimic retarget: keypoint error [cm]", "—"),
     ("retarget_synthetic", "foot_slide_cm_per_step_kept", "synthetic retarget: stance-foot slide [cm/stance]",

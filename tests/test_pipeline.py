@@ -28,7 +28,7 @@ def test_a_recipe_that_cannot_run_fails_before_any_stage(tmp_path):
 def test_every_driver_is_a_recipe_of_steps():
     main = reproduce.plan("tiny")
     pipeline.check(main)
-    assert [s.key for s in main][:3] == ["robot", "teacher_rollouts", "model_based_rollouts"]
+    assert [s.key for s in main][:3] == ["robot", "teacher_rollouts", "retarget_synthetic"]
     assert main[[s.key for s in main].index("train")].inputs["data"] == [Result("teacher_rollouts", "dataset")]
     row = dataclasses.replace(studies.rows("ablations")[0], seed=3)
     steps = studies.steps(row, "tiny")
