@@ -243,9 +243,9 @@ def add_set_flag(parser) -> None:
 def cli_config(cfg: C, args, flags: dict[str, str]) -> C:
     """A stage's config from its command line: ``cfg`` (the preset's) with the named flags that were given
     (``flags``: each flag's argparse dest -> the field path it sets), then every ``--set``."""
-    named = {path: v for dest, path in flags.items()  # a flag left out is None (a switch: False), never 0
-             if (v := getattr(args, dest)) is not None and v is not False}
-    cfg = override(cfg, named)
+    for dest, path in flags.items():  # a flag left out is None (a switch: False), never 0
+        if (v := getattr(args, dest)) is not None and v is not False:  # one at a time, so an error names its flag
+            cfg = override(cfg, {path: v}, where=f"--{dest.replace('_', '-')} ")
     return override(cfg, parse_set(getattr(args, "set", None)), where="--set ")
 
 

@@ -24,7 +24,7 @@ SCENARIOS = ("yaw", "gait", "command", "push", "friction", "payload", "legs")  #
 # closed-loop selection chooses on 100 validation episodes inside the command-feedback loop (``ntp_lite.selection``).
 # DEPARTURES from the paper, labelled: the input noise, the schedule's floor and the selection are kit levers, and the
 # paper also trains on the action-free data (model-based and retargeted). The paper's own recipe, which falls here, is
-# ``python -m ntp_lite study action_free``'s "complete + observation-only" row (docs/research_log.md has both measured).
+# ``python -m ntp_lite study action_free``'s "the paper's recipe" row (docs/research_log.md has both measured).
 STUDENT = (("teacher_rollouts",), {"action_input_noise": 0.3, "min_lr_ratio": 0.0, "keep_checkpoints": 4})
 #: ``TrainConfig`` overrides of the two recipes notebook 05 trains: the kit's (``STUDENT``) and the paper's (all data)
 RECIPES = {"kit": STUDENT[1], "paper": {}}

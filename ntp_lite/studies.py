@@ -2,7 +2,8 @@
 prediction-vs-tracking correlation (``python -m ntp_lite study NAME``).
 
 A study is a list of :class:`Row` (which data, which model, which training). A row runs the pipeline's own stages —
-``rollouts.run`` / ``retarget.run`` for its data, ``train.run`` for its model, ``evaluate.run`` for each scenario —
+``rollouts.run`` / ``retarget.run`` for its data, ``train.run`` for its model, ``selection.run`` for the kit's
+recipe, ``evaluate.run`` for each scenario —
 and every one of them caches its output by config hash (datasets and finished trainings are reused, an evaluation
 already in its folder is returned as it is). So a study killed mid-way resumes where it stopped, a rerun costs only
 the cache look-ups, and two studies that share a row (every study's ``baseline``) train it once.
@@ -14,7 +15,9 @@ shipped row instead of training it again, so a study longer than one sitting fin
 :func:`stale_rows` lists the shipped rows the current code would no longer produce. Rows run here one after another
 (``--executor local``) or as jobs of submitit's local or Slurm executor (``--executor slurm --partition P``).
 
-Rows, as in the paper (§Experiments):
+Rows, as in the paper (§Experiments), each on the kit's recipe (``reproduce.STUDENT``: the main job's training, the
+weights chosen by closed-loop selection and every scenario evaluated inside the command-feedback loop, as the shipped
+student walks) with one thing changed, so that a difference is one lever's on the student the kit ships:
 
 * ``ablations``: concatenated vs separate tokens; aligned vs non-aligned prediction; joint vs staged training;
   state-action vs action-only loss; continuous vs discretised (binned) predictions with a cross-entropy loss, which
@@ -22,11 +25,13 @@ Rows, as in the paper (§Experiments):
 * ``scaling``: training trajectories (¼, ½, 1 and 2 × the preset's teacher episodes), context 16 / 32 / 48, model
   small / medium / large (paper 1M / 2M / 8M; in the tiny preset width 16 / 32 / 64);
 * ``action_free``: complete (teacher) episodes only vs complete + observation-only (model-based, synthetic gait
-  and DeepMimic retargeted, emulated video), on the protocol and on unseen (backward) commands;
+  and DeepMimic retargeted, emulated video), on the protocol and on unseen (backward) commands; and the paper's own
+  recipe on all of that data (its training, its final weights, no loop);
 * ``seeds``: ``baseline`` at training seeds 0, 1, 2, so every difference can be read against seed noise;
 * ``correlation``: every model of the others (rows that resolve to the same model count once), tracking error vs
   held-out prediction error, Pearson r with a bootstrap 95 % CI over the models (paper: r = 0.87 over 14 models;
-  the action-only model has no state prediction, hence no prediction error, as in the paper).
+  the action-only model has no state prediction, hence no prediction error, as in the paper). The prediction error
+  is the run's final weights'; a row in the loop tracks with the weights selection chose among its last ones.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ import numpy as np
 
 from ntp_lite.config import ConfigError, atomic_write_text, config_hash, for_preset, override, preset_name
 from ntp_lite.motion import SOURCES as MOTION_SOURCES
+from ntp_lite.reproduce import STUDENT
 
 DATA_SOURCES = ("teacher", "model_based", "synthetic", "deepmimic", "video")  # complete first, then obs-only
 
@@ -56,9 +62,19 @@ class Row:
     data_scale: float = 1.0  # teacher episodes, as a multiple of the preset's
     seed: int = 0  # training seed
     scenarios: tuple[str, ...] = ("protocol",)
+    # the kit's deployment: the weights closed-loop selection chooses among the run's kept ones and its final ones
+    # (``TrainConfig.keep_checkpoints``), that selection and every scenario inside the command-feedback loop
+    loop: bool = False
 
 
-BASELINE = Row("baseline")
+KIT = STUDENT[1]  #: the kit's training (``reproduce.STUDENT``'s ``TrainConfig`` overrides)
+BASELINE = Row("baseline", train=dict(KIT), loop=True)
+PAPER = Row("the paper's recipe")  # the paper's training, its final weights, evaluated alone
+
+
+def _kit(**train) -> dict:
+    """The kit's training with ``train`` changed."""
+    return {**KIT, **train}
 
 
 def _rows() -> dict[str, list[Row]]:
@@ -68,7 +84,7 @@ def _rows() -> dict[str, list[Row]]:
                       r(BASELINE, name="separate tokens", model={"token_layout": "separate"}),
                       r(BASELINE, name="non-aligned prediction",
                         model={"token_layout": "separate", "alignment": "nonaligned"}),
-                      r(BASELINE, name="staged training", train={"staged": True}),
+                      r(BASELINE, name="staged training", train=_kit(staged=True)),
                       r(BASELINE, name="action-only loss", model={"loss": "action_only"}),
                       r(BASELINE, name="binned predictions", model={"head": "binned"})],
         "scaling": [*(r(BASELINE, name=f"data ×{s:g}", data_scale=s) for s in (0.25, 0.5, 1.0, 2.0)),
@@ -76,6 +92,8 @@ def _rows() -> dict[str, list[Row]]:
                     *(r(BASELINE, name=f"model {s}", model={"size": s}) for s in ("small", "medium", "large"))],
         "action_free": [r(BASELINE, name="complete only", scenarios=("protocol", "command")),
                         r(BASELINE, name="complete + observation-only", sources=DATA_SOURCES,
+                          scenarios=("protocol", "command")),
+                        r(PAPER, name="the paper's recipe (complete + observation-only)", sources=DATA_SOURCES,
                           scenarios=("protocol", "command"))],
         "seeds": [r(BASELINE, name=f"baseline, seed {s}", seed=s) for s in (0, 1, 2)],
     }
@@ -163,16 +181,24 @@ def train_config(row: Row, preset: str):
 
 def steps(row: Row, preset: str) -> list:
     """The row as a recipe (:mod:`ntp_lite.pipeline`): its data, its training at its own training seed
-    (``Row.seed``), and one evaluation per scenario of the student it trains."""
-    from ntp_lite import evaluate
+    (``Row.seed``), with ``Row.loop`` the selection among its kept weights inside the command-feedback loop, and one
+    evaluation per scenario of the student it trains (inside the loop with ``Row.loop``)."""
+    from ntp_lite import evaluate, selection
     from ntp_lite.pipeline import Result, Step
 
     ecfg = for_preset(evaluate.EvalConfig, preset)
     data = data_steps(row, preset)
     train = Step("train", "train", train_config(row, preset),
                  {"data": [Result(d.key, "dataset") for d in data], "progress": False}, seed=row.seed)
-    return [*data, train, *(Step(sc, "evaluate", ecfg, {"policy": Result("train", "checkpoint"), "scenario": sc})
-                            for sc in row.scenarios)]
+    if not row.loop:
+        return [*data, train, *(Step(sc, "evaluate", ecfg, {"policy": Result("train", "checkpoint"), "scenario": sc})
+                                for sc in row.scenarios)]
+    loop = evaluate.CommandFeedback()
+    select = Step("select", "select", dataclasses.replace(for_preset(selection.SelectConfig, preset), feedback=loop),
+                  {"checkpoints": [Result("train", "workdir")]})
+    return [*data, train, select, *(Step(sc, "evaluate", ecfg, {"policy": Result("select", "checkpoint"),
+                                                                "scenario": sc, "feedback": loop})
+                                    for sc in row.scenarios)]
 
 
 def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
@@ -181,9 +207,10 @@ def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
 
     t0 = time.perf_counter()
     res = pipeline.run(steps(row, preset), out, seed=seed, jobs=jobs)
-    tr, evals = res["train"], {sc: res[sc] for sc in row.scenarios}
+    tr, evals, chosen = res["train"], {sc: res[sc] for sc in row.scenarios}, res.get("select")
     return {"row": row.name, "model": row.model, "train": row.train, "sources": list(row.sources),
-            "data_scale": row.data_scale, "training_seed": row.seed, "checkpoint": tr["checkpoint"],
+            "data_scale": row.data_scale, "training_seed": row.seed, "loop": row.loop,
+            "checkpoint": (chosen or tr)["checkpoint"], "selected_step": chosen["step"] if chosen else None,
             "n_params": tr["n_params"], "val_prediction_error": tr["val_prediction_error"],
             "trained": not tr.get("reused", False),
             **{f"{sc}_{k}": evals[sc].get(k) for sc in row.scenarios
@@ -237,7 +264,16 @@ def row_hash(row: Row, preset: str, seed: int) -> str:
 
     return config_hash({"preset": preset, "data": data_configs(row, preset), "train": train_config(row, preset),
                         "eval": for_preset(evaluate.EvalConfig, preset), "scenarios": list(row.scenarios),
-                        "seed": seed, "training_seed": row.seed})
+                        "seed": seed, "training_seed": row.seed, **_loop_key(row, preset)})
+
+
+def _loop_key(row: Row, preset: str) -> dict:
+    """What ``Row.loop`` adds to a row's hash: the selection and the loop (nothing for a row without it)."""
+    from ntp_lite import evaluate, selection
+
+    if not row.loop:
+        return {}
+    return {"select": for_preset(selection.SelectConfig, preset), "feedback": evaluate.CommandFeedback()}
 
 
 # --- rows shipped with the kit ---------------------------------------------------------------------------------
@@ -434,8 +470,9 @@ def run_cli(args) -> dict:
     if args.ship:
         for s in studies.values():
             ship_rows(s)
-    return {name: {"rows": [{k: r.get(k) for k in ("row", "training_seed", "protocol_tracking_error_mean",
-                                                   "protocol_falls", "val_prediction_error", "source")}
+    return {name: {"rows": [{k: r.get(k) for k in ("row", "training_seed", "loop", "selected_step",
+                                                   "protocol_tracking_error_mean", "protocol_falls",
+                                                   "val_prediction_error", "source")}
                             for r in s["rows"]],
                    **({"correlation": s["correlation"]} if "correlation" in s else {}),
                    "wall_s": s["wall_s"], "results": str(Path(args.out) / "studies" / f"{name}.json"),

@@ -191,3 +191,23 @@ def test_the_training_seed_is_set_in_one_place(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--set seed: the training seed is the stage's --seed flag" in err[0], err
     assert not (tmp_path / "out").exists()
+
+
+# the flags and fields of the kit's recipe (input-action noise, the schedule's floor, kept weights, selection, starts)
+@pytest.mark.parametrize("argv, says", [
+    (["train", "--data", "{data}", "--keep-checkpoints", "-1"], "--keep-checkpoints"),
+    (["train", "--data", "{data}", "--action-input-noise", "-0.1"], "--action-input-noise"),
+    (["train", "--data", "{data}", "--set", "min_lr_ratio=1.5"], "--set TrainConfig.min_lr_ratio"),
+    (["select", "--checkpoints", "{data}", "--episodes", "0"], "--episodes"),
+    (["select", "--checkpoints", "{missing}"], "missing"),
+    (["rollout", "--warmup", "-1"], "--warmup"),
+    (["rollout", "--action-noise", "-0.1"], "--action-noise"),
+])
+def test_bad_input_to_the_recipes_flags_is_one_line_exit_2_nothing_written(tmp_path, capsys, argv, says):
+    data, out = tmp_path / "data", tmp_path / "out"
+    data.mkdir()
+    argv = [a.format(data=data, missing=tmp_path / "missing") for a in argv]
+    assert cli.console([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ntp_lite: error:") and says in err[0], err
+    assert not out.exists()

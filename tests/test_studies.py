@@ -57,7 +57,10 @@ def test_study_cli(tmp_path, capsys):
     assert cli.main(["study", "action_free", "--preset", "tiny", "--out", str(tmp_path)]) == 0
     m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rows = m["action_free"]["rows"]
-    assert [r["row"] for r in rows] == ["complete only", "complete + observation-only"]
+    assert [r["row"] for r in rows] == ["complete only", "complete + observation-only",
+                                        "the paper's recipe (complete + observation-only)"]
+    assert [r["loop"] for r in rows] == [True, True, False]  # the kit's recipe in its loop; the paper's alone
+    assert rows[0]["selected_step"] is not None and rows[2]["selected_step"] is None
     assert all(np.isfinite(r["protocol_tracking_error_mean"]) for r in rows)
     with pytest.raises(SystemExit):
         cli.main(["study", "everything", "--out", str(tmp_path)])
