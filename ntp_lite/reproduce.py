@@ -55,8 +55,7 @@ def plan(preset: str) -> list[Step]:
         evaluation("evaluate_teacher", "teacher"),
         Step("train", "train", for_preset(train.TrainConfig, preset).replace(**overrides),
              {"data": [Result(k, "dataset") for k in data]}),
-        Step("select", "select", dataclasses.replace(for_preset(selection.SelectConfig, preset), feedback=loop),
-             {"checkpoints": [Result("train", "workdir")]}),
+        Step("select", "select", selection.in_the_loop(preset), {"checkpoints": [Result("train", "workdir")]}),
         evaluation("evaluate_student", student),
         # the same student inside the command-feedback loop (a departure, labelled in its row of the report)
         evaluation("evaluate_student_feedback", student, feedback=loop),

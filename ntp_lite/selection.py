@@ -74,6 +74,12 @@ class SelectConfig(Presets):
         return dataclasses.replace(self.eval, episodes=self.episodes)
 
 
+def in_the_loop(preset: str | None = None) -> SelectConfig:
+    """The kit's recipe's selection (``reproduce.plan``, ``studies.BASELINE``): the preset's, every candidate
+    evaluated inside the command-feedback loop with its defaults, where the chosen weights will walk."""
+    return dataclasses.replace(for_preset(SelectConfig, preset), feedback=CommandFeedback())
+
+
 def candidates(paths) -> list[Path]:
     """Checkpoint files from ``paths``: a file is itself; a training run folder gives its kept weights
     (``model_step<S>.safetensors``) by step, then its final ``model.safetensors``."""

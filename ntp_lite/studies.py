@@ -194,8 +194,7 @@ def steps(row: Row, preset: str) -> list:
         return [*data, train, *(Step(sc, "evaluate", ecfg, {"policy": Result("train", "checkpoint"), "scenario": sc})
                                 for sc in row.scenarios)]
     loop = evaluate.CommandFeedback()
-    select = Step("select", "select", dataclasses.replace(for_preset(selection.SelectConfig, preset), feedback=loop),
-                  {"checkpoints": [Result("train", "workdir")]})
+    select = Step("select", "select", selection.in_the_loop(preset), {"checkpoints": [Result("train", "workdir")]})
     return [*data, train, select, *(Step(sc, "evaluate", ecfg, {"policy": Result("select", "checkpoint"),
                                                                 "scenario": sc, "feedback": loop})
                                     for sc in row.scenarios)]
@@ -269,11 +268,11 @@ def row_hash(row: Row, preset: str, seed: int) -> str:
 
 def _loop_key(row: Row, preset: str) -> dict:
     """What ``Row.loop`` adds to a row's hash: the selection and the loop (nothing for a row without it)."""
-    from ntp_lite import evaluate, selection
+    from ntp_lite import selection
 
     if not row.loop:
         return {}
-    return {"select": for_preset(selection.SelectConfig, preset), "feedback": evaluate.CommandFeedback()}
+    return {"select": selection.in_the_loop(preset)}
 
 
 # --- rows shipped with the kit ---------------------------------------------------------------------------------
