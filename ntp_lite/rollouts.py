@@ -159,15 +159,16 @@ class RolloutConfig(Validated):
     # The data's teacher adapts its step time from the first step (hurry_after_steps = 0): it survives more of the
     # noise, and the episodes it falls in are dropped; the reference teacher of the evaluations keeps the 4-step
     # delay, which never fell from rest (research log, "Starts from rest").
+    # Its velocity integrator moves by at most 0.15 m/s a step (integrator_step_limit): a fast command no longer
+    # winds it to its bound in the first step, so it falls neither in clean starts from rest nor as often under the
+    # noise mix, and the data keeps more of the fast starts (research log, "The integrator limit at every data seed").
     # Perturbed-pose starts and pushes are opt-in (perturbed_start_fraction, push_probability): adding a quarter of
     # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (row e7 of the research log's
     # "The student walks: the lever table")
     NOISE_MIX = (0.0, 0.01, 0.02, 0.03)
     WARMUP_MIX = (0.0,)
-    # Limiting its integrator per step (integrator_step_limit 0.15) stops its falls in clean starts from rest (4 → 0
-    # of 200) but is opt-in: the students trained on such data fell more often or tracked worse (research log,
-    # "The integrator limit: not adopted", rows e14, e15)
-    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX, teacher=TeacherConfig(hurry_after_steps=0))
+    MIX = dict(action_noise_levels=NOISE_MIX, warmup_levels=WARMUP_MIX,
+               teacher=TeacherConfig(hurry_after_steps=0, integrator_step_limit=0.15))
 
     @classmethod
     def default(cls) -> RolloutConfig:

@@ -332,9 +332,9 @@ def test_integrator_step_limit_keeps_a_fast_start_from_winding_it_up(env):
             values.append(info["integrator"])
         return values
 
-    data_teacher = dataclasses.replace(TeacherConfig(), hurry_after_steps=0)
-    unlimited = first_steps(data_teacher)
-    limited = first_steps(dataclasses.replace(data_teacher, integrator_step_limit=0.05))
+    from_step_one = dataclasses.replace(TeacherConfig(), hurry_after_steps=0)
+    unlimited = first_steps(from_step_one)
+    limited = first_steps(dataclasses.replace(from_step_one, integrator_step_limit=0.05))
     assert max(unlimited) > 0.2, unlimited
     assert 0.0 < max(limited) <= 0.05 + 1e-12, limited
 

@@ -2,8 +2,8 @@
 
 Each episode is an ordinary teacher rollout of the default preset (``ntp_lite.rollouts.run_episode``, random
 command, 10 s) with one noise level σ on every executed target and one warm-up, for ``TeacherConfig()`` with any
-override: ``--set hurry_after_steps=0`` gives the default preset's data teacher, i.e. the numbers
-``python -m ntp_lite rollout --action-noise σ --warmup W`` reports.
+override: ``--set hurry_after_steps=0 --set integrator_step_limit=0.15`` gives the default preset's data teacher,
+i.e. the numbers ``python -m ntp_lite rollout --action-noise σ --warmup W`` reports.
 The basin table (docs/research_log.md, "What we changed: swing-foot feedback and step-time adaptation"; also
 docs/teacher_basin.csv) comes from it, each row one invocation of this script.
 ``--protocol N`` instead runs that teacher on the paper's protocol with N episodes (``ntp_lite.evaluate``, seed 0,
@@ -12,7 +12,8 @@ in tracking, which the data's teacher passes on to the student.
 
     .venv/bin/python -m ntp_lite.benchmarks.teacher_basin --sigma 0.03 --episodes 60 [--warmup 1.0] \\
         [--set swing_feedback=0]
-    .venv/bin/python -m ntp_lite.benchmarks.teacher_basin --protocol 100 --set hurry_after_steps=0
+    .venv/bin/python -m ntp_lite.benchmarks.teacher_basin --protocol 100 --set hurry_after_steps=0 \\
+        --set integrator_step_limit=0.15
 """
 
 from __future__ import annotations
