@@ -160,8 +160,8 @@ class RolloutConfig(Validated):
     # noise, and the episodes it falls in are dropped; the reference teacher of the evaluations keeps the 4-step
     # delay, which never fell from rest (research log, "Starts from rest").
     # Its velocity integrator moves by at most 0.15 m/s a step (integrator_step_limit): a fast command no longer
-    # winds it to its bound in the first step, so it falls neither in clean starts from rest nor as often under the
-    # noise mix, and the data keeps more of the fast starts (research log, "The integrator limit at every data seed").
+    # winds it to its bound in the first step, so it falls less often in clean starts from rest and under the noise
+    # mix, and the data keeps more of the fast starts (research log, "The integrator limit at every data seed").
     # Perturbed-pose starts and pushes are opt-in (perturbed_start_fraction, push_probability): adding a quarter of
     # perturbed starts (σ 0.03 rad) and a fifth of 60 N pushes made the student worse (row e7 of the research log's
     # "The student walks: the lever table")
