@@ -372,10 +372,9 @@ def _check_card_against_artifact(card: dict, root: Path, seed: int) -> None:
 def test_teacher_card_matches_code_and_tiny_artifact(teacher_ds):
     card = _card("teacher")
     _check_card_against_code("teacher", card)
-    assert card["teacher_hurry_after_steps"] == {
-        p: RolloutConfig.for_source("teacher", p).teacher.hurry_after_steps for p in ("tiny", "default", "paper")}
-    assert card["teacher_integrator_step_limit"] == {
-        p: RolloutConfig.for_source("teacher", p).teacher.integrator_step_limit for p in ("tiny", "default", "paper")}
+    for field in ("hurry_after_steps", "integrator_step_limit"):  # the data teacher's settings per preset
+        assert card[f"teacher_{field}"] == {
+            p: getattr(RolloutConfig.for_source("teacher", p).teacher, field) for p in ("tiny", "default", "paper")}
     assert card["paper_command_ranges"] == {"vx": [0.0, 1.0], "vy": [-0.5, 0.5], "yaw_rate": [-0.5, 0.5]}
     _check_card_against_artifact(card, teacher_ds["j1"], teacher_ds["seed"])
 
