@@ -156,6 +156,8 @@ def test_set_reaches_any_field_and_names_a_wrong_one(tmp_path, capsys):
     assert cfg.teacher.hurry_after_steps == 0 and cfg.commands.hi == (0.7, 0.15, 0.5)
     for bad, says in (("teacher.nope=1", "--set RolloutConfig.teacher.nope: no such field"),
                       ("episodes=-1", "--set RolloutConfig.episodes: expected an int >= 1"),
+                      ("teacher.integrator_step_limit=0",  # the data teacher's limit (default and paper presets)
+                       "--set TeacherConfig.integrator_step_limit: expected a finite number > 0 m/s"),
                       ("episodes", "--set: 'episodes'; expected PATH=VALUE")):
         assert cli.console(["rollout", "--out", str(tmp_path), "--set", bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
