@@ -143,11 +143,13 @@ class RolloutConfig(Validated):
             # the normal is clipped at 0 in vx; 30 % of episodes instead draw vx ~ U(-0.5, 0)
             cmds = CommandRange(mean=(0.3, 0.0, 0.0), std=(0.3, 0.08, 0.25), lo=(0.0, -0.15, -0.5),
                                 hi=(0.8, 0.15, 0.5), backward_fraction=0.3)
-            # no action noise: the model-based variant withholds its actions, noise would only blur its states
+            # no action noise: the model-based variant withholds its actions, noise would only blur its states.
+            # The controller is the preset's data teacher (``base.teacher``), the one whose actions the complete
+            # episodes carry, so the student is not shown a second way of walking the same command (research
+            # log, "The model-based episodes from the data teacher")
             return dataclasses.replace(base, source=source, commands=cmds, randomize=True,
                                        episodes=max(1, base.episodes // 2), action_noise_levels=(0.0,),
-                                       perturbed_start_fraction=0.0, push_probability=0.0,
-                                       teacher=TeacherConfig())  # the controller the variant was validated with
+                                       perturbed_start_fraction=0.0, push_probability=0.0)
         if source not in SOURCES:
             raise ConfigError(f"RolloutConfig.source: unknown source {source!r}; expected one of {SOURCES}")
         return dataclasses.replace(base, source=source)
