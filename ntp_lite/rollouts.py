@@ -3,13 +3,13 @@
 Two sources:
 
 * ``teacher`` — complete trajectories: observation (``ntp_lite.layout``) + the 20 position targets the teacher sent.
-* ``model_based`` — the same controller family treated as a torque-level controller, so actions are withheld
-  (``action`` = 0, ``has_action`` = false), with per-episode randomized walking height ("leg length"), step
-  clearance and floor bounciness, and a wider command range that includes backward walking.
+* ``model_based`` — the same controller, at the data teacher's settings, treated as a torque-level controller, so
+  actions are withheld (``action`` = 0, ``has_action`` = false), with per-episode randomized walking height ("leg
+  length"), step clearance and floor bounciness, and a wider command range that includes backward walking.
 
-Each 10 s episode starts at the ``stand`` keyframe, steps in place for a zero-command warm-up (per episode 0 or
-1 s in the default preset: half the episodes start walking at t = 0), then follows one command drawn from a
-clipped normal (optionally changed mid-episode). Recovery data: in a share of the teacher episodes the servos get
+Each 10 s episode starts at the ``stand`` keyframe, steps in place for a zero-command warm-up drawn per episode from
+``warmup_levels`` (the default preset: none, every episode starts walking at t = 0), then follows one command drawn
+from a clipped normal (optionally changed mid-episode). Recovery data: in a share of the teacher episodes the servos get
 the teacher's target plus Ornstein-Uhlenbeck noise (``ou_noise``), while the dataset records the clean target.
 Falls end the episode; fallen episodes are counted in the metrics and dropped from the dataset
 (``ntp_lite.dataset.generate``).

@@ -396,6 +396,16 @@ def test_model_based_card_matches_code_and_tiny_artifact(model_based_ds):
     assert r["torso_height_m"][0] <= drawn["torso_height"] <= r["torso_height_m"][1]
 
 
+def test_model_based_episodes_walk_with_the_data_teacher():
+    # the observation-only episodes show the controller whose actions the complete episodes carry, per preset
+    card = _card("model_based")
+    for p in ("tiny", "default", "paper"):
+        teacher = RolloutConfig.for_source("teacher", p).teacher
+        assert RolloutConfig.for_source("model_based", p).teacher == teacher, p
+        for field in ("hurry_after_steps", "integrator_step_limit"):
+            assert card[f"teacher_{field}"][p] == getattr(teacher, field), (p, field)
+
+
 def test_command_range_defaults_are_the_teacher_card():
     assert CommandRange() == RolloutConfig.for_source("teacher", "default").commands
 
