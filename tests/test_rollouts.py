@@ -314,6 +314,8 @@ def _check_card_against_code(source: str, card: dict) -> None:
         assert card["action_noise"]["sigma_levels_rad"][preset] == list(cfg.action_noise_levels), (source, preset)
         assert card["config_hash"][preset] == config_hash(cfg), (
             f"{CARDS[source].name}: config_hash.{preset} is stale; the code's is {config_hash(cfg)}")
+        for field in ("hurry_after_steps", "integrator_step_limit"):  # the data teacher's settings per preset
+            assert card[f"teacher_{field}"][preset] == getattr(cfg.teacher, field), (source, preset, field)
     cfg = RolloutConfig.for_source(source, "default")
     assert card["episode_seconds"] == cfg.env.episode_seconds and card["warmup_seconds"] == cfg.warmup
     assert card["physics_dt_s"] == cfg.env.robot.timestep and card["dt_s"] == cfg.env.control_dt
@@ -372,9 +374,6 @@ def _check_card_against_artifact(card: dict, root: Path, seed: int) -> None:
 def test_teacher_card_matches_code_and_tiny_artifact(teacher_ds):
     card = _card("teacher")
     _check_card_against_code("teacher", card)
-    for field in ("hurry_after_steps", "integrator_step_limit"):  # the data teacher's settings per preset
-        assert card[f"teacher_{field}"] == {
-            p: getattr(RolloutConfig.for_source("teacher", p).teacher, field) for p in ("tiny", "default", "paper")}
     assert card["paper_command_ranges"] == {"vx": [0.0, 1.0], "vy": [-0.5, 0.5], "yaw_rate": [-0.5, 0.5]}
     _check_card_against_artifact(card, teacher_ds["j1"], teacher_ds["seed"])
 
@@ -398,12 +397,8 @@ def test_model_based_card_matches_code_and_tiny_artifact(model_based_ds):
 
 def test_model_based_episodes_walk_with_the_data_teacher():
     # the observation-only episodes show the controller whose actions the complete episodes carry, per preset
-    card = _card("model_based")
     for p in ("tiny", "default", "paper"):
-        teacher = RolloutConfig.for_source("teacher", p).teacher
-        assert RolloutConfig.for_source("model_based", p).teacher == teacher, p
-        for field in ("hurry_after_steps", "integrator_step_limit"):
-            assert card[f"teacher_{field}"][p] == getattr(teacher, field), (p, field)
+        assert RolloutConfig.for_source("model_based", p).teacher == RolloutConfig.for_source("teacher", p).teacher, p
 
 
 def test_command_range_defaults_are_the_teacher_card():
