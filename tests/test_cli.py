@@ -213,3 +213,49 @@ def test_bad_input_to_the_recipes_flags_is_one_line_exit_2_nothing_written(tmp_p
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("ntp_lite: error:") and says in err[0], err
     assert not out.exists()
+
+
+def _bad_fps(root):
+    info = json.loads((root / "meta/info.json").read_text())
+    (root / "meta/info.json").write_text(json.dumps({**info, "fps": 30}))
+
+
+def _bad_joint_order(root):  # two joints swapped in the observation's declared names
+    info = json.loads((root / "meta/info.json").read_text())
+    names = info["features"]["observation.state"]["names"]
+    i, j = names.index("pos_left_knee"), names.index("pos_left_hip_pitch")
+    names[i], names[j] = names[j], names[i]
+    (root / "meta/info.json").write_text(json.dumps(info))
+
+
+def _bad_actions(root):  # an action-free (mocap) episode that claims actions
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = root / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(path)
+    has = pa.array([True] * t.num_rows)
+    pq.write_table(t.set_column(t.schema.get_field_index("has_action"), "has_action", has), path)
+
+
+# issue 28's bad action-free data: wrong fps, wrong joint order, actions where none should be
+@pytest.mark.parametrize("corrupt, rel, field", [
+    (_bad_fps, "meta/info.json", "fps"),
+    (_bad_joint_order, "meta/info.json", "features.observation.state.names"),
+    (_bad_actions, "data/chunk-000/file-000.parquet", "has_action"),
+])
+def test_a_bad_action_free_dataset_beside_good_data_is_one_line_naming_file_and_field(tmp_path, capsys, corrupt,
+                                                                                       rel, field):
+    from ntp_lite.dataset import write_dataset
+    from ntp_lite.tokens import toy_gait_episodes
+
+    good, bad, out = tmp_path / "teacher", tmp_path / "mocap", tmp_path / "out"
+    write_dataset(good, toy_gait_episodes(2, 20), config={"source": "teacher"})
+    write_dataset(bad, toy_gait_episodes(2, 20, seed=1, with_actions=False), config={"source": "mocap"})
+    corrupt(bad)
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    assert cli.console(["train", "--data", str(good), str(bad), "--preset", "tiny", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad / rel) in err[0] and repr(field) in err[0], err
+    assert not out.exists()
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before  # nothing written or changed
