@@ -59,6 +59,9 @@ class Row:
     model: dict = field(default_factory=dict)  # ModelConfig overrides; "size": small | medium | large
     train: dict = field(default_factory=dict)  # TrainConfig overrides
     sources: tuple[str, ...] = ("teacher",)  # from DATA_SOURCES
+    # a source's data config changed from the preset's, in :func:`ntp_lite.config.override`'s dialect:
+    # ``{"model_based": {"randomize": False}}`` (keys: sources of the row)
+    data: dict = field(default_factory=dict)
     data_scale: float = 1.0  # teacher episodes, as a multiple of the preset's
     seed: int = 0  # training seed
     scenarios: tuple[str, ...] = ("protocol",)
@@ -133,6 +136,9 @@ def data_configs(row: Row, preset: str) -> list[tuple[str, object]]:
     from ntp_lite import rollouts  # the stages load torch / MuJoCo: imported when a row runs
     from ntp_lite.retarget import stage as retarget
 
+    unknown = sorted(set(row.data) - set(row.sources))
+    if unknown:
+        raise ConfigError(f"Row.data: {unknown} changes a source the row does not use; its sources: {row.sources}")
     out = []
     for src in row.sources:
         if src in ("teacher", "model_based"):
@@ -140,12 +146,13 @@ def data_configs(row: Row, preset: str) -> list[tuple[str, object]]:
             base = TINY_TEACHER_EPISODES if preset == "tiny" and src == "teacher" else cfg.episodes
             # at least 2 teacher episodes: training holds whole episodes out for its prediction error
             n = max(2, int(round(base * (row.data_scale if src == "teacher" else 1.0))))
-            out.append(("rollout", dataclasses.replace(cfg, episodes=n)))
+            stage, cfg = "rollout", dataclasses.replace(cfg, episodes=n)
         elif src in MOTION_SOURCES:  # any registered motion source, retargeted
-            out.append(("retarget", dataclasses.replace(for_preset(retarget.RetargetRunConfig, preset), source=src)))
+            stage, cfg = "retarget", dataclasses.replace(for_preset(retarget.RetargetRunConfig, preset), source=src)
         else:
             raise ConfigError(f"Row.sources: unknown source {src!r}; expected 'teacher', 'model_based' or one of "
                               f"{tuple(MOTION_SOURCES)}")
+        out.append((stage, override(cfg, row.data.get(src), where=f"Row.data[{src!r}]: ")))
     return out
 
 

@@ -25,6 +25,22 @@ def test_study_rows_cover_the_paper():
         studies.rows("nope")
 
 
+def test_a_row_changes_a_sources_data_config_in_the_override_dialect():
+    import dataclasses
+
+    base = dataclasses.replace(studies.BASELINE, sources=("teacher", "model_based"))
+    row = dataclasses.replace(base, data={"model_based": {"randomize": False, "teacher.hurry_after_steps": 4}})
+    (_, t0), (_, m0) = studies.data_configs(base, "default")
+    (_, t1), (_, m1) = studies.data_configs(row, "default")
+    assert t1 == t0 and m0.randomize and not m1.randomize and m1.teacher.hurry_after_steps == 4
+    assert m1.teacher.integrator_step_limit == m0.teacher.integrator_step_limit  # only what was named
+    assert studies.row_hash(row, "default", 0) != studies.row_hash(base, "default", 0)
+    with pytest.raises(ConfigError, match=r"Row.data: \['video'\] changes a source the row does not use"):
+        studies.data_configs(dataclasses.replace(base, data={"video": {"clips": 2}}), "default")
+    with pytest.raises(ConfigError, match=r"Row.data\['model_based'\]: RolloutConfig.randomise: no such field"):
+        studies.data_configs(dataclasses.replace(base, data={"model_based": {"randomise": False}}), "default")
+
+
 def test_correlation_with_bootstrap():
     rows = [{"val_prediction_error": x, "protocol_tracking_error_mean": 2 * x + 1} for x in np.linspace(0, 1, 8)]
     c = studies.correlation(rows, bootstrap=200)
