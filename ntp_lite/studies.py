@@ -60,7 +60,8 @@ class Row:
     train: dict = field(default_factory=dict)  # TrainConfig overrides
     sources: tuple[str, ...] = ("teacher",)  # from DATA_SOURCES
     # a source's data config changed from the preset's, in :func:`ntp_lite.config.override`'s dialect:
-    # ``{"model_based": {"randomize": False}}`` (keys: sources of the row)
+    # ``{"model_based": {"randomize": False}}`` (keys: sources of the row); applied last, so an ``episodes`` here
+    # replaces the count ``data_scale`` gives
     data: dict = field(default_factory=dict)
     data_scale: float = 1.0  # teacher episodes, as a multiple of the preset's
     seed: int = 0  # training seed
@@ -139,6 +140,10 @@ def data_configs(row: Row, preset: str) -> list[tuple[str, object]]:
     unknown = sorted(set(row.data) - set(row.sources))
     if unknown:
         raise ConfigError(f"Row.data: {unknown} changes a source the row does not use; its sources: {row.sources}")
+    for src, changes in row.data.items():
+        if not isinstance(changes, dict) or "source" in changes:
+            raise ConfigError(f"Row.data[{src!r}]: expected a dict of the source's config changes (its key names the "
+                              f"source, not a 'source' field), got {changes!r}")
     out = []
     for src in row.sources:
         if src in ("teacher", "model_based"):
@@ -215,7 +220,8 @@ def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
     res = pipeline.run(steps(row, preset), out, seed=seed, jobs=jobs)
     tr, evals, chosen = res["train"], {sc: res[sc] for sc in row.scenarios}, res.get("select")
     return {"row": row.name, "model": row.model, "train": row.train, "sources": list(row.sources),
-            "data_scale": row.data_scale, "training_seed": row.seed, "loop": row.loop,
+            "data_scale": row.data_scale, **({"data": row.data} if row.data else {}), "training_seed": row.seed,
+            "loop": row.loop,
             "checkpoint": (chosen or tr)["checkpoint"], "selected_step": chosen["step"] if chosen else None,
             "n_params": tr["n_params"], "val_prediction_error": tr["val_prediction_error"],
             "trained": not tr.get("reused", False),
@@ -387,7 +393,7 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     shipped = {r["config_hash"]: r for r in shipped_rows()} if use_shipped else {}
     runs = {h: r for h, r in zip(hashes, todo, strict=True) if h not in shipped}  # one run per distinct config
     if executor != "local":  # every distinct dataset first, each by one job
-        need = {(x.sources, x.data_scale): x for x in runs.values()}
+        need = {config_hash(data_configs(x, preset)): x for x in runs.values()}
         _map(datasets, [(r, preset, seed, out, jobs) for r in need.values()], executor, out / "studies" / "jobs",
              partition, timeout_min)
     done = _map(run_row, [(r, preset, seed, out, jobs) for r in runs.values()], executor, out / "studies" / "jobs",

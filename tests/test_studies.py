@@ -39,6 +39,9 @@ def test_a_row_changes_a_sources_data_config_in_the_override_dialect():
         studies.data_configs(dataclasses.replace(base, data={"video": {"clips": 2}}), "default")
     with pytest.raises(ConfigError, match=r"Row.data\['model_based'\]: RolloutConfig.randomise: no such field"):
         studies.data_configs(dataclasses.replace(base, data={"model_based": {"randomise": False}}), "default")
+    for bad in (3, {"source": "teacher"}):
+        with pytest.raises(ConfigError, match=r"Row.data\['model_based'\]: expected a dict"):
+            studies.data_configs(dataclasses.replace(base, data={"model_based": bad}), "default")
 
 
 def test_correlation_with_bootstrap():
