@@ -50,6 +50,7 @@ from ntp_lite.config import (
     to_dict,
     write_config_json,
 )
+from ntp_lite.inverse_dynamics import InverseDynamics
 from ntp_lite.layout import mirror_action, mirror_obs
 from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
@@ -95,6 +96,11 @@ class TrainConfig(Presets):
     # (``StudentPolicy(symmetric=True)``) runs the model on mirrored contexts too (research log, "Mirror symmetry").
     # Validation episodes stay as recorded
     mirror_augment: bool = False
+    # what the student is shown for the actions of observation-only episodes: "mask" (the paper: the mask token
+    # [M], their windows train the state prediction only) or "inverse_dynamics" (opt-in, a DEPARTURE): actions
+    # inferred from consecutive observations by a map fitted on the training split's complete episodes
+    # (``ntp_lite.inverse_dynamics``), so those episodes train the action head too
+    action_free_actions: str = param("mask", choices=("mask", "inverse_dynamics"), added=True)
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
     ckpt_interval: int = param(250, ge=1, integer=True)  # also the spacing of the kept weights
@@ -376,6 +382,9 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     if not any(bool(np.any(e.has_action)) for e in train_eps):
         raise TrainError(f"{[str(d.root) for d in datasets]}: field 'has_action': no training episode has "
                          f"actions; the model needs at least one complete (teacher) episode")
+    if cfg.action_free_actions == "inverse_dynamics":
+        inverse = InverseDynamics.fit([e for e in train_eps if bool(np.any(e.has_action))])
+        train_eps = [inverse.label(e) for e in train_eps]
     if cfg.mirror_augment:
         train_eps = train_eps + [mirror_episode(e) for e in train_eps]
     normalizer = Normalizer.from_episodes(train_eps)

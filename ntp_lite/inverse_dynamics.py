@@ -1,0 +1,77 @@
+"""Actions for observation-only episodes inferred by an inverse-dynamics map (opt-in; a DEPARTURE from the paper).
+
+The paper shows the student observation-only trajectories with a mask token [M] in place of the missing actions,
+so they train the state prediction only. ``TrainConfig.action_free_actions = "inverse_dynamics"`` instead labels
+every step t of such an episode that has a next observation with ``a_t = f(o_t, o_{t+1})``, fitted on the training
+split's complete episodes, and trains on those episodes as if complete (the way VPT uses unlabelled video).
+
+Rule: ``f`` is linear in the standardised proprioception of both steps (gyro, gravity, joint positions and
+velocities; the command field is left out, since the map is the servos' and the body's physics, not the intent),
+fitted by ridge regression. Why: an action is a PD target held for one control step, so it is close to a linear
+function of where the joints were and where they went; such a map is local physics and carries over to gaits the
+complete episodes never show (backward walking), where the student's action head, trained on forward walking
+only, has to extrapolate. Fit error on held-out teacher episodes and on labelled backward ones: research log,
+"Actions inferred for the model-based episodes".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ntp_lite.layout import OBS_FIELDS
+
+# the observation columns the map reads: everything after the command field
+_FEATURES = slice(OBS_FIELDS["command"].stop, None)
+RIDGE = 1e-3  # ridge weight per (standardised) feature, relative to the number of fitted pairs
+
+
+def _pairs(obs: np.ndarray) -> np.ndarray:
+    """(T, m) observations -> (T-1, 2·f) features [o_t, o_{t+1}] of each step that has a next observation."""
+    o = np.asarray(obs, np.float64)[:, _FEATURES]
+    return np.concatenate([o[:-1], o[1:]], axis=1)
+
+
+@dataclass(frozen=True)
+class InverseDynamics:
+    """``a_t = ((x - mean) / std) · weight + bias`` with ``x = [o_t, o_{t+1}]`` (see the module docstring)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    weight: np.ndarray
+    bias: np.ndarray
+
+    @classmethod
+    def fit(cls, episodes) -> InverseDynamics:
+        """Ridge regression over every step of ``episodes`` that has an action and a next observation."""
+        xs, ys = [], []
+        for e in episodes:
+            has = np.asarray(e.has_action, bool)[:-1]
+            if len(e.obs) >= 2 and has.any():
+                xs.append(_pairs(e.obs)[has])
+                ys.append(np.asarray(e.action, np.float64)[:-1][has])
+        if not xs:
+            raise ValueError("InverseDynamics.fit: no episode has an action step with a next observation")
+        x, y = np.concatenate(xs), np.concatenate(ys)
+        mean, std = x.mean(0), x.std(0) + 1e-6
+        z = (x - mean) / std
+        y_mean = y.mean(0)
+        weight = np.linalg.solve(z.T @ z + RIDGE * len(z) * np.eye(z.shape[1]), z.T @ (y - y_mean))
+        return cls(mean=mean, std=std, weight=weight, bias=y_mean)
+
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        """(T, m) observations -> (T-1, n) inferred actions of steps 0..T-2."""
+        return ((_pairs(obs) - self.mean) / self.std) @ self.weight + self.bias
+
+    def label(self, episode):
+        """The episode with every step that has a next observation labelled (the last stays action-free);
+        an episode that already has actions, or has fewer than 2 steps, is returned as it is."""
+        T = len(episode.obs)
+        if T < 2 or np.any(episode.has_action):
+            return episode
+        action = np.zeros_like(np.asarray(episode.action, np.float32))
+        action[:-1] = self.predict(episode.obs)
+        has = np.arange(T) < T - 1
+        return episode._replace(action=action.astype(np.float32), has_action=has,
+                                meta={**episode.meta, "actions": "inverse_dynamics"})

@@ -1,0 +1,63 @@
+"""Inferred actions for observation-only episodes (``TrainConfig.action_free_actions = "inverse_dynamics"``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ntp_lite.config import to_dict
+from ntp_lite.dataset import Episode, write_dataset
+from ntp_lite.inverse_dynamics import InverseDynamics
+from ntp_lite.layout import ACTION_DIM, OBS_DIM
+from ntp_lite.policy import load_checkpoint
+from ntp_lite.tokens import toy_gait_episodes
+from ntp_lite.train import TrainConfig, train
+
+
+def _linear_episodes(n: int, T: int, seed: int, w: np.ndarray, with_actions: bool = True) -> list[Episode]:
+    """Random observations whose action is a fixed linear map of (o_t, o_{t+1}) without the command field."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for _ in range(n):
+        obs = rng.normal(size=(T, OBS_DIM)).astype(np.float32)
+        x = np.concatenate([obs[:-1, 3:], obs[1:, 3:]], 1)
+        act = np.zeros((T, ACTION_DIM), np.float32)
+        act[:-1] = x @ w
+        has = np.arange(T) < T - 1
+        if not with_actions:
+            act[:], has = 0.0, np.zeros(T, bool)
+        eps.append(Episode(obs=obs, action=act, has_action=has, task="teacher" if with_actions else "model_based",
+                           meta={}))
+    return eps
+
+
+def test_a_linear_inverse_dynamics_is_recovered_and_labels_only_observation_only_episodes():
+    w = np.random.default_rng(0).normal(scale=0.1, size=(2 * (OBS_DIM - 3), ACTION_DIM))
+    f = InverseDynamics.fit(_linear_episodes(8, 200, 1, w))
+    (truth,) = _linear_episodes(1, 50, 2, w)
+    (bare,) = _linear_episodes(1, 50, 2, w, with_actions=False)
+    labelled = f.label(bare)
+    assert labelled.has_action[:-1].all() and not labelled.has_action[-1] and not labelled.action[-1].any()
+    err = np.abs(labelled.action[:-1] - truth.action[:-1]).max()
+    assert err < 0.05 * np.abs(truth.action).max(), err  # ridge shrinks a little, no more
+    np.testing.assert_array_equal(labelled.obs, bare.obs)
+    assert labelled.meta["actions"] == "inverse_dynamics"
+    assert f.label(truth) is truth  # an episode with actions keeps its own
+    with pytest.raises(ValueError, match="no episode has an action"):
+        InverseDynamics.fit([bare])
+
+
+def test_training_on_inferred_actions_differs_is_recorded_and_the_default_keeps_old_hashes(tmp_path: Path):
+    eps = toy_gait_episodes(6, 60, seed=1) + toy_gait_episodes(3, 60, seed=2, with_actions=False)
+    data = write_dataset(tmp_path / "toy", eps, config={"generator": "toy_gait_episodes"})
+    cfg = TrainConfig.tiny().replace(steps=6)
+    assert "action_free_actions" not in to_dict(cfg)  # a field added after the shipped runs: old hashes hold
+    inferred = train(cfg.replace(action_free_actions="inverse_dynamics"), [data], tmp_path / "i", progress=False)
+    masked = train(cfg, [data], tmp_path / "m", progress=False)
+    assert Path(inferred.checkpoint).read_bytes() != Path(masked.checkpoint).read_bytes()
+    _, _, meta = load_checkpoint(inferred.checkpoint)
+    assert meta["train_config"]["action_free_actions"] == "inverse_dynamics"
+    _, _, plain = load_checkpoint(masked.checkpoint)
+    assert "action_free_actions" not in plain["train_config"]
