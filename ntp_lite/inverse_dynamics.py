@@ -64,6 +64,20 @@ class InverseDynamics:
         """(T, m) observations -> (T-1, n) inferred actions of steps 0..T-2."""
         return ((_pairs(obs) - self.mean) / self.std) @ self.weight + self.bias
 
+    def rms_error(self, episodes, frames=None) -> np.ndarray:
+        """Per-joint rms error [rad] of the inferred actions against the recorded ones over every labelled step of
+        ``episodes`` with a next observation; ``frames(obs)`` (T-1,) bool keeps only some of them (e.g. backward)."""
+        sq = []
+        for e in episodes:
+            keep = np.asarray(e.has_action, bool)[:-1].copy()
+            if frames is not None and len(e.obs) >= 2:
+                keep &= frames(np.asarray(e.obs)[:-1])
+            if len(e.obs) >= 2 and keep.any():
+                sq.append((self.predict(e.obs)[keep] - np.asarray(e.action, np.float64)[:-1][keep]) ** 2)
+        if not sq:
+            raise ValueError("InverseDynamics.rms_error: no labelled step to compare")
+        return np.sqrt(np.concatenate(sq).mean(0))
+
     def label(self, episode):
         """The episode with every step that has a next observation labelled (the last stays action-free);
         an episode that already has actions, or has fewer than 2 steps, is returned as it is."""

@@ -44,6 +44,8 @@ def test_a_linear_inverse_dynamics_is_recovered_and_labels_only_observation_only
     assert err < 0.05 * np.abs(truth.action).max(), err  # ridge shrinks a little, no more
     np.testing.assert_array_equal(labelled.obs, bare.obs)
     assert labelled.meta["actions"] == "inverse_dynamics"
+    assert f.rms_error([truth]).max() < 0.05 * np.abs(truth.action).max()
+    assert f.rms_error([truth], frames=lambda o: o[:, 0] > 0).shape == (ACTION_DIM,)
     assert f.label(truth) is truth  # an episode with actions keeps its own
     with pytest.raises(ValueError, match="no episode has an action"):
         InverseDynamics.fit([bare])
