@@ -8,10 +8,11 @@ split's complete episodes, and trains on those episodes as if complete (the way 
 Rule: ``f`` is linear in the standardised proprioception of both steps (gyro, gravity, joint positions and
 velocities; the command field is left out, since the map is the servos' and the body's physics, not the intent),
 fitted by ridge regression. Why: an action is a PD target held for one control step, so it is close to a linear
-function of where the joints were and where they went; such a map is local physics and carries over to gaits the
-complete episodes never show (backward walking), where the student's action head, trained on forward walking
-only, has to extrapolate. Fit error on held-out teacher episodes and on labelled backward ones: research log,
-"Actions inferred for the model-based episodes".
+function of where the joints were and where they went, local physics that may carry over to gaits the complete
+episodes never show (backward walking), where the student's action head, trained on forward walking only, has to
+extrapolate. Measured (research log, "Backward episodes drawn like the teacher's, and actions inferred for them"):
+the map's per-step error on backward episodes is close to its forward one, yet students trained on its labels lose
+the backward walking the masked episodes give, so the default stays the paper's mask token.
 """
 
 from __future__ import annotations
