@@ -3,7 +3,7 @@
 The paper shows the student observation-only trajectories with a mask token [M] in place of the missing actions,
 so they train the state prediction only. ``TrainConfig.action_free_actions = "inverse_dynamics"`` instead labels
 every step t of such an episode that has a next observation with ``a_t = f(o_t, o_{t+1})``, fitted on the training
-split's complete episodes, and trains on those episodes as if complete (the way VPT uses unlabelled video).
+split's complete teacher episodes, and trains on those episodes as if complete (the way VPT uses unlabelled video).
 
 Rule: ``f`` is linear in the standardised proprioception of both steps (gyro, gravity, joint positions and
 velocities; the command field is left out, since the map is the servos' and the body's physics, not the intent),

@@ -3,7 +3,8 @@
 ``train(cfg, datasets, workdir)`` fits the transformer of :mod:`ntp_lite.model` to the windows of
 :mod:`ntp_lite.tokens`: AdamW, linear warm-up then cosine decay, gradient clipping. Joint training (default) uses
 every episode from the start; staged training first pre-trains on observation prediction over all episodes, then
-fine-tunes with actions on the complete ones (paper "Joint training").
+fine-tunes with actions on the complete ones (paper "Joint training"; with ``action_free_actions =
+"inverse_dynamics"`` the labelled episodes count as complete).
 
 Validation is episode-level: held-out teacher episodes (episodes marked ``split = "val"`` in the dataset when
 there are any), else held-out episodes of any complete source. Its metric is the paper's prediction error: the
@@ -98,8 +99,9 @@ class TrainConfig(Presets):
     mirror_augment: bool = False
     # what the student is shown for the actions of observation-only episodes: "mask" (the paper: the mask token
     # [M], their windows train the state prediction only) or "inverse_dynamics" (opt-in, a DEPARTURE): actions
-    # inferred from consecutive observations by a map fitted on the training split's complete episodes
-    # (``ntp_lite.inverse_dynamics``), so those episodes train the action head too
+    # inferred from consecutive observations by a map fitted on the training split's teacher-driven complete
+    # episodes (not DAgger's, whose states the student drove; ``ntp_lite.inverse_dynamics``); the labelled episodes
+    # then count as complete everywhere: in the action loss, the action statistics and a staged run's fine-tuning
     action_free_actions: str = param("mask", choices=("mask", "inverse_dynamics"), added=True)
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
@@ -383,7 +385,8 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
         raise TrainError(f"{[str(d.root) for d in datasets]}: field 'has_action': no training episode has "
                          f"actions; the model needs at least one complete (teacher) episode")
     if cfg.action_free_actions == "inverse_dynamics":
-        inverse = InverseDynamics.fit([e for e in train_eps if bool(np.any(e.has_action))])
+        inverse = InverseDynamics.fit([e for e in train_eps if bool(np.all(e.has_action))
+                                       and not str(e.meta.get("origin", "")).startswith("dagger:")])
         train_eps = [inverse.label(e) for e in train_eps]
     if cfg.mirror_augment:
         train_eps = train_eps + [mirror_episode(e) for e in train_eps]
@@ -458,7 +461,7 @@ class RunData:
     """The windows one run trains and validates on, fixed before its first step."""
 
     windows: EpisodeWindows  # training windows (every episode)
-    finetune: EpisodeWindows  # the fine-tuning stage's (complete episodes only); ``windows`` when not staged
+    finetune: EpisodeWindows  # the fine-tuning stage's (episodes with actions only); ``windows`` when not staged
     val: EpisodeWindows
     val_idx: np.ndarray  # the validation windows used (a fixed, seeded subset when there are more)
     normalizer: Normalizer

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+from safetensors.torch import load_file
 
 from ntp_lite.config import to_dict
 from ntp_lite.dataset import Episode, write_dataset
@@ -45,7 +47,8 @@ def test_a_linear_inverse_dynamics_is_recovered_and_labels_only_observation_only
     np.testing.assert_array_equal(labelled.obs, bare.obs)
     assert labelled.meta["actions"] == "inverse_dynamics"
     assert f.rms_error([truth]).max() < 0.05 * np.abs(truth.action).max()
-    assert f.rms_error([truth], frames=lambda o: o[:, 0] > 0).shape == (ACTION_DIM,)
+    some = f.rms_error([truth], frames=lambda o: o[:, 0] > 0)  # the frames kept: those with command vx > 0
+    assert some.shape == (ACTION_DIM,) and not np.allclose(some, f.rms_error([truth]))
     assert f.label(truth) is truth  # an episode with actions keeps its own
     with pytest.raises(ValueError, match="no episode has an action"):
         InverseDynamics.fit([bare])
@@ -58,7 +61,9 @@ def test_training_on_inferred_actions_differs_is_recorded_and_the_default_keeps_
     assert "action_free_actions" not in to_dict(cfg)  # a field added after the shipped runs: old hashes hold
     inferred = train(cfg.replace(action_free_actions="inverse_dynamics"), [data], tmp_path / "i", progress=False)
     masked = train(cfg, [data], tmp_path / "m", progress=False)
-    assert Path(inferred.checkpoint).read_bytes() != Path(masked.checkpoint).read_bytes()
+    # the weights themselves (the files differ by their recorded config alone): the inferred actions are trained on
+    a, b = load_file(inferred.checkpoint), load_file(masked.checkpoint)
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith(("blocks.", "head.")))
     _, _, meta = load_checkpoint(inferred.checkpoint)
     assert meta["train_config"]["action_free_actions"] == "inverse_dynamics"
     _, _, plain = load_checkpoint(masked.checkpoint)
