@@ -34,6 +34,19 @@ def _pairs(obs: np.ndarray) -> np.ndarray:
     return np.concatenate([o[:-1], o[1:]], axis=1)
 
 
+def _labelled(episodes, frames=None):
+    """(features, recorded actions) of every step of ``episodes`` that has an action and a next observation;
+    ``frames(obs)`` (T-1,) bool keeps only some of them."""
+    for e in episodes:
+        if len(e.obs) < 2:
+            continue
+        keep = np.asarray(e.has_action, bool)[:-1]
+        if frames is not None:
+            keep = keep & frames(np.asarray(e.obs)[:-1])
+        if keep.any():
+            yield _pairs(e.obs)[keep], np.asarray(e.action, np.float64)[:-1][keep]
+
+
 @dataclass(frozen=True)
 class InverseDynamics:
     """``a_t = ((x - mean) / std) · weight + bias`` with ``x = [o_t, o_{t+1}]`` (see the module docstring)."""
@@ -46,15 +59,10 @@ class InverseDynamics:
     @classmethod
     def fit(cls, episodes) -> InverseDynamics:
         """Ridge regression over every step of ``episodes`` that has an action and a next observation."""
-        xs, ys = [], []
-        for e in episodes:
-            has = np.asarray(e.has_action, bool)[:-1]
-            if len(e.obs) >= 2 and has.any():
-                xs.append(_pairs(e.obs)[has])
-                ys.append(np.asarray(e.action, np.float64)[:-1][has])
-        if not xs:
+        pairs = list(_labelled(episodes))
+        if not pairs:
             raise ValueError("InverseDynamics.fit: no episode has an action step with a next observation")
-        x, y = np.concatenate(xs), np.concatenate(ys)
+        x, y = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
         mean, std = x.mean(0), x.std(0) + 1e-6
         z = (x - mean) / std
         y_mean = y.mean(0)
@@ -63,18 +71,15 @@ class InverseDynamics:
 
     def predict(self, obs: np.ndarray) -> np.ndarray:
         """(T, m) observations -> (T-1, n) inferred actions of steps 0..T-2."""
-        return ((_pairs(obs) - self.mean) / self.std) @ self.weight + self.bias
+        return self._apply(_pairs(obs))
+
+    def _apply(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.mean) / self.std) @ self.weight + self.bias
 
     def rms_error(self, episodes, frames=None) -> np.ndarray:
         """Per-joint rms error [rad] of the inferred actions against the recorded ones over every labelled step of
         ``episodes`` with a next observation; ``frames(obs)`` (T-1,) bool keeps only some of them (e.g. backward)."""
-        sq = []
-        for e in episodes:
-            keep = np.asarray(e.has_action, bool)[:-1].copy()
-            if frames is not None and len(e.obs) >= 2:
-                keep &= frames(np.asarray(e.obs)[:-1])
-            if len(e.obs) >= 2 and keep.any():
-                sq.append((self.predict(e.obs)[keep] - np.asarray(e.action, np.float64)[:-1][keep]) ** 2)
+        sq = [(self._apply(x) - y) ** 2 for x, y in _labelled(episodes, frames)]
         if not sq:
             raise ValueError("InverseDynamics.rms_error: no labelled step to compare")
         return np.sqrt(np.concatenate(sq).mean(0))
@@ -85,8 +90,7 @@ class InverseDynamics:
         T = len(episode.obs)
         if T < 2 or np.any(episode.has_action):
             return episode
-        action = np.zeros_like(np.asarray(episode.action, np.float32))
+        action = np.zeros((T, self.weight.shape[1]), np.float32)
         action[:-1] = self.predict(episode.obs)
-        has = np.arange(T) < T - 1
-        return episode._replace(action=action.astype(np.float32), has_action=has,
+        return episode._replace(action=action, has_action=np.arange(T) < T - 1,
                                 meta={**episode.meta, "actions": "inverse_dynamics"})

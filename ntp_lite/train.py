@@ -211,14 +211,19 @@ def mirror_episode(e):
     return e._replace(obs=mirror_obs(e.obs).astype(np.float32), action=action, meta={**e.meta, "mirrored": True})
 
 
+def teacher_driven(e) -> bool:
+    """A complete teacher episode whose states the teacher drove: not DAgger's (``ntp_lite.dagger``), which carry
+    teacher labels on the student's states."""
+    return (bool(np.all(e.has_action)) and e.task == "teacher"
+            and not str(e.meta.get("origin", "")).startswith("dagger:"))
+
+
 def split_episodes(datasets, cfg: TrainConfig) -> tuple[list, list, str]:
     """Episode-level split -> (train episodes, validation episodes, description of the validation pool)."""
     episodes = [e for ds in datasets for e in ds.episodes if e.meta.get("split") != "test"]
     complete = [i for i, e in enumerate(episodes) if bool(np.all(e.has_action))]
-    # DAgger episodes (``ntp_lite.dagger``) carry teacher labels on student states: never validation, so every
-    # round is validated on the same held-out teacher episodes
-    teacher = [i for i in complete if episodes[i].task == "teacher"
-               and not str(episodes[i].meta.get("origin", "")).startswith("dagger:")]
+    # DAgger episodes are never validation, so every round is validated on the same held-out teacher episodes
+    teacher = [i for i in complete if teacher_driven(episodes[i])]
     pool, source = (teacher, "teacher") if teacher else (complete, "complete")
     marked = [i for i in pool if episodes[i].meta.get("split") == "val"]
     if marked:
@@ -385,8 +390,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
         raise TrainError(f"{[str(d.root) for d in datasets]}: field 'has_action': no training episode has "
                          f"actions; the model needs at least one complete (teacher) episode")
     if cfg.action_free_actions == "inverse_dynamics":
-        inverse = InverseDynamics.fit([e for e in train_eps if bool(np.all(e.has_action))
-                                       and not str(e.meta.get("origin", "")).startswith("dagger:")])
+        inverse = InverseDynamics.fit([e for e in train_eps if teacher_driven(e)])
         train_eps = [inverse.label(e) for e in train_eps]
     if cfg.mirror_augment:
         train_eps = train_eps + [mirror_episode(e) for e in train_eps]
