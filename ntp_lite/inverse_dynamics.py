@@ -4,6 +4,8 @@ The paper shows the student observation-only trajectories with a mask token [M] 
 so they train the state prediction only. ``TrainConfig.action_free_actions = "inverse_dynamics"`` instead labels
 every step t of such an episode that has a next observation with ``a_t = f(o_t, o_{t+1})``, fitted on the training
 split's complete teacher episodes, and trains on those episodes as if complete (the way VPT uses unlabelled video).
+``"inverse_dynamics_inputs"`` shows the inferred actions as the previous-action inputs only: their action targets
+stay masked, the normalisation statistics are the mask token's run's, so the one change is [M] → ``f`` on the inputs.
 
 Rule: ``f`` is linear in the standardised proprioception of both steps (gyro, gravity, joint positions and
 velocities; the command field is left out, since the map is the servos' and the body's physics, not the intent),
@@ -25,6 +27,7 @@ from ntp_lite.layout import OBS_FIELDS
 
 # the observation columns the map reads: everything after the command field
 _FEATURES = slice(OBS_FIELDS["command"].stop, None)
+INPUTS_ONLY = "inverse_dynamics_inputs"  # the meta["actions"] of labels shown as inputs, never imitated
 RIDGE = 1e-3  # ridge weight per (standardised) feature, relative to the number of fitted pairs
 
 
@@ -84,13 +87,20 @@ class InverseDynamics:
             raise ValueError("InverseDynamics.rms_error: no labelled step to compare")
         return np.sqrt(np.concatenate(sq).mean(0))
 
-    def label(self, episode):
+    def label(self, episode, targets: bool = True):
         """The episode with every step that has a next observation labelled (the last stays action-free);
-        an episode that already has actions, or has fewer than 2 steps, is returned as it is."""
+        an episode that already has actions, or has fewer than 2 steps, is returned as it is. ``targets`` False marks
+        the labels as inputs only (``meta["actions"] = INPUTS_ONLY``: :func:`action_targets` leaves them out)."""
         T = len(episode.obs)
         if T < 2 or np.any(episode.has_action):
             return episode
         action = np.zeros((T, self.weight.shape[1]), np.float32)
         action[:-1] = self.predict(episode.obs)
         return episode._replace(action=action, has_action=np.arange(T) < T - 1,
-                                meta={**episode.meta, "actions": "inverse_dynamics"})
+                                meta={**episode.meta, "actions": "inverse_dynamics" if targets else INPUTS_ONLY})
+
+
+def action_targets(episodes) -> list[bool]:
+    """Per episode: whether its actions are loss targets (False for labels :meth:`InverseDynamics.label` marked
+    inputs only)."""
+    return [e.meta.get("actions") != INPUTS_ONLY for e in episodes]

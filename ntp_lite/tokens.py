@@ -147,7 +147,10 @@ class EpisodeWindows:
     ``len(w)`` windows; ``w.batch(idx)`` builds a :class:`Batch` for window indices ``idx`` with pure array
     indexing (no Python loop over windows)."""
 
-    def __init__(self, episodes: Sequence, cfg: ModelConfig, normalizer: Normalizer):
+    def __init__(self, episodes: Sequence, cfg: ModelConfig, normalizer: Normalizer,
+                 action_targets: Sequence[bool] | None = None):
+        """``action_targets`` (per episode; None: all True): False keeps an episode's actions as previous-action
+        inputs but out of the loss (inferred actions shown, never imitated)."""
         m, n = cfg.obs_dim, cfg.action_dim
         if normalizer.obs_dim != m or normalizer.action_dim != n:
             raise ModelError(f"statistics: dims ({normalizer.obs_dim}, {normalizer.action_dim}) do not match the "
@@ -162,6 +165,12 @@ class EpisodeWindows:
             self.obs, has, act = np.zeros((0, m), np.float32), np.zeros(0, bool), np.zeros((0, n), np.float32)
         self.action = np.where(has[:, None], act, 0.0).astype(np.float32)
         self.has = has
+        if action_targets is None:
+            self.target = has
+        else:
+            if len(action_targets) != len(episodes):
+                raise ModelError(f"action_targets: {len(action_targets)} flags for {len(episodes)} episodes")
+            self.target = has & np.repeat(np.asarray(action_targets, bool), lengths)
         self.local = np.concatenate([np.arange(T) for T in lengths]) if lengths else np.zeros(0, np.int64)
         task_of = {t: i for i, t in enumerate(TASKS)}
         per_episode = [np.full(T, task_of.get(str(e.task), -1)) for T, e in zip(lengths, episodes, strict=True)]
@@ -191,7 +200,7 @@ class EpisodeWindows:
         prev_action = np.where(prev_has[..., None], self.action[sp], 0.0)
         next_obs = np.where(valid[..., None], self.obs[np.where(valid, s + 1, 0)], 0.0)  # o_{t+1}
         act = np.where(valid[..., None], self.action[sc], 0.0)  # a_t
-        has_now = valid & self.has[sc]
+        has_now = valid & self.target[sc]  # a_t is a loss target
         want_o = predict_obs and cfg.loss == "state_action"
         B = len(g)
         if cfg.token_layout == "concat":
@@ -207,7 +216,7 @@ class EpisodeWindows:
                 t_o[..., :m], m_o[..., :m] = next_obs, (valid & want_o)[..., None]
                 t_a[..., m:], m_a[..., m:] = act, (has_now & predict_actions)[..., None]
             else:
-                t_o[..., m:], m_o[..., m:] = prev_action, (prev_has & predict_actions)[..., None]
+                t_o[..., m:], m_o[..., m:] = prev_action, (prev_has & self.target[sp] & predict_actions)[..., None]
                 t_a[..., :m], m_a[..., :m] = next_obs, (valid & want_o)[..., None]
             targets = np.stack([t_o, t_a], axis=2).reshape(B, 2 * K, m + n)
             mask = np.stack([m_o, m_a], axis=2).reshape(B, 2 * K, m + n)

@@ -51,7 +51,7 @@ from ntp_lite.config import (
     to_dict,
     write_config_json,
 )
-from ntp_lite.inverse_dynamics import InverseDynamics
+from ntp_lite.inverse_dynamics import InverseDynamics, action_targets
 from ntp_lite.layout import mirror_action, mirror_obs
 from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
@@ -101,8 +101,11 @@ class TrainConfig(Presets):
     # [M], their windows train the state prediction only) or "inverse_dynamics" (opt-in, a DEPARTURE): actions
     # inferred from consecutive observations by a map fitted on the training split's teacher-driven complete
     # episodes (not DAgger's, whose states the student drove; ``ntp_lite.inverse_dynamics``); the labelled episodes
-    # then count as complete everywhere: in the action loss, the action statistics and a staged run's fine-tuning
-    action_free_actions: str = param("mask", choices=("mask", "inverse_dynamics"), added=True)
+    # then count as complete everywhere: in the action loss, the action statistics and a staged run's fine-tuning;
+    # or "inverse_dynamics_inputs" (opt-in, a DEPARTURE): the inferred actions replace [M] on the previous-action
+    # inputs only, their targets stay out of the loss and the statistics and fine-tuning are the mask token's
+    action_free_actions: str = param("mask", choices=("mask", "inverse_dynamics", "inverse_dynamics_inputs"),
+                                     added=True)
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
     ckpt_interval: int = param(250, ge=1, integer=True)  # also the spacing of the kept weights
@@ -389,14 +392,17 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     if not any(bool(np.any(e.has_action)) for e in train_eps):
         raise TrainError(f"{[str(d.root) for d in datasets]}: field 'has_action': no training episode has "
                          f"actions; the model needs at least one complete (teacher) episode")
-    if cfg.action_free_actions == "inverse_dynamics":
+    if cfg.action_free_actions != "mask":
         inverse = InverseDynamics.fit([e for e in train_eps if teacher_driven(e)])
-        train_eps = [inverse.label(e) for e in train_eps]
+        train_eps = [inverse.label(e, cfg.action_free_actions == "inverse_dynamics") for e in train_eps]
     if cfg.mirror_augment:
         train_eps = train_eps + [mirror_episode(e) for e in train_eps]
-    normalizer = Normalizer.from_episodes(train_eps)
-    win = EpisodeWindows(train_eps, mcfg, normalizer)
-    complete_eps = [e for e in train_eps if bool(np.any(e.has_action))]
+    targets = action_targets(train_eps)
+    # the action statistics and the fine-tuning stage are the action targets' (inputs-only labels are neither)
+    normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
+                                           for e, t in zip(train_eps, targets, strict=True)])
+    win = EpisodeWindows(train_eps, mcfg, normalizer, targets)
+    complete_eps = [e for e, t in zip(train_eps, targets, strict=True) if t and bool(np.any(e.has_action))]
     val_win = EpisodeWindows(val_eps, mcfg, normalizer)
     val_idx = np.arange(len(val_win))
     if len(val_idx) > cfg.val_max_windows:

@@ -68,3 +68,37 @@ def test_training_on_inferred_actions_differs_is_recorded_and_the_default_keeps_
     assert meta["train_config"]["action_free_actions"] == "inverse_dynamics"
     _, _, plain = load_checkpoint(masked.checkpoint)
     assert "action_free_actions" not in plain["train_config"]
+
+
+def test_inferred_actions_as_inputs_only_replace_the_mask_token_and_stay_out_of_the_loss(tmp_path: Path):
+    from ntp_lite.inverse_dynamics import action_targets
+    from ntp_lite.model import ModelConfig
+    from ntp_lite.tokens import EpisodeWindows, Normalizer
+
+    complete, bare = toy_gait_episodes(6, 60, seed=1), toy_gait_episodes(3, 60, seed=2, with_actions=False)
+    f = InverseDynamics.fit(complete)
+    shown = [f.label(e, targets=False) for e in bare]
+    assert action_targets(complete + shown) == [True] * 6 + [False] * 3
+    assert action_targets([f.label(e) for e in bare]) == [True] * 3
+    mcfg = ModelConfig.tiny()
+    norm = Normalizer.from_episodes(complete + bare)
+    win = EpisodeWindows(complete + shown, mcfg, norm, action_targets(complete + shown))
+    last = len(win) - 1  # a window of the last (labelled) episode
+    b = win.batch([last])
+    assert b.prev_has[0, -1]  # the inferred action is the input where [M] was
+    n = mcfg.action_dim
+    assert not b.loss_mask[..., -n:].any() and b.loss_mask[..., :-n].any()  # only its states are targets
+    with pytest.raises(Exception, match="action_targets: 2 flags for 9 episodes"):
+        EpisodeWindows(complete + shown, mcfg, norm, [True, False])
+
+    data = write_dataset(tmp_path / "toy", complete + bare, config={"generator": "toy_gait_episodes"})
+    cfg = TrainConfig.tiny().replace(steps=6)
+    runs = {m: train(cfg.replace(action_free_actions=m), [data], tmp_path / m, progress=False)
+            for m in ("inverse_dynamics_inputs", "inverse_dynamics", "mask")}
+    w = {m: load_file(r.checkpoint) for m, r in runs.items()}
+    inputs = w["inverse_dynamics_inputs"]
+    for other in ("inverse_dynamics", "mask"):
+        assert any(not torch.equal(inputs[k], w[other][k]) for k in inputs if k.startswith(("blocks.", "head.")))
+    stats = {m: load_checkpoint(r.checkpoint)[1] for m, r in runs.items()}  # the normalisers
+    np.testing.assert_array_equal(stats["inverse_dynamics_inputs"].act_std, stats["mask"].act_std)
+    assert not np.array_equal(stats["inverse_dynamics"].act_std, stats["mask"].act_std)
