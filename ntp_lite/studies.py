@@ -25,8 +25,10 @@ student walks) with one thing changed, so that a difference is one lever's on th
 * ``scaling``: training trajectories (¼, ½, 1 and 2 × the preset's teacher episodes), context 16 / 32 / 48, model
   small / medium / large (paper 1M / 2M / 8M; in the tiny preset width 16 / 32 / 64);
 * ``action_free``: complete (teacher) episodes only vs complete + observation-only (model-based, synthetic gait
-  and DeepMimic retargeted, emulated video), on the protocol and on unseen (backward) commands; and the paper's own
-  recipe on all of that data (its training, its final weights, no loop);
+  and DeepMimic retargeted, emulated video), trained jointly and staged (pre-trained on every episode's
+  observations for the first quarter of the steps, then fine-tuned with actions on the complete ones), on the
+  protocol and on unseen (backward) commands; and the paper's own recipe on all of that data (its training, its
+  final weights, no loop);
 * ``seeds``: ``baseline`` at training seeds 0, 1, 2, so every difference can be read against seed noise;
 * ``correlation``: every model of the others (rows that resolve to the same model count once), tracking error vs
   held-out prediction error, Pearson r with a bootstrap 95 % CI over the models (paper: r = 0.87 over 14 models;
@@ -97,6 +99,10 @@ def _rows() -> dict[str, list[Row]]:
         "action_free": [r(BASELINE, name="complete only", scenarios=("protocol", "command")),
                         r(BASELINE, name="complete + observation-only", sources=DATA_SOURCES,
                           scenarios=("protocol", "command")),
+                        # the paper's other way to train on both (its "Joint vs staged"): the observation-only
+                        # episodes shape the pre-training only, the action head is fine-tuned on complete ones
+                        r(BASELINE, name="complete + observation-only, staged", sources=DATA_SOURCES,
+                          train=_kit(staged=True, pretrain_fraction=0.25), scenarios=("protocol", "command")),
                         r(PAPER, name="the paper's recipe (complete + observation-only)", sources=DATA_SOURCES,
                           scenarios=("protocol", "command"))],
         "seeds": [r(BASELINE, name=f"baseline, seed {s}", seed=s) for s in (0, 1, 2)],

@@ -77,9 +77,11 @@ def test_study_cli(tmp_path, capsys):
     m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rows = m["action_free"]["rows"]
     assert [r["row"] for r in rows] == ["complete only", "complete + observation-only",
+                                        "complete + observation-only, staged",
                                         "the paper's recipe (complete + observation-only)"]
-    assert [r["loop"] for r in rows] == [True, True, False]  # the kit's recipe in its loop; the paper's alone
-    assert rows[0]["selected_step"] is not None and rows[2]["selected_step"] is None
+    assert [r["loop"] for r in rows] == [True, True, True, False]  # the kit's recipe in its loop; the paper's alone
+    assert rows[0]["selected_step"] is not None and rows[3]["selected_step"] is None
+    assert rows[2]["val_prediction_error"] != rows[1]["val_prediction_error"]  # the staged row is its own model
     assert all(np.isfinite(r["protocol_tracking_error_mean"]) for r in rows)
     with pytest.raises(SystemExit):
         cli.main(["study", "everything", "--out", str(tmp_path)])
