@@ -14,7 +14,8 @@ function of where the joints were and where they went, local physics that may ca
 episodes never show (backward walking), where the student's action head, trained on forward walking only, has to
 extrapolate. Measured (research log, "Backward episodes drawn like the teacher's, and actions inferred for them"):
 the map's per-step error on backward episodes is close to its forward one, yet students trained on its labels lose
-the backward walking the masked episodes give, so the default stays the paper's mask token.
+the backward walking the masked episodes give, and shown as inputs only they neither keep the forward walk nor
+walk backward ("Staged training, and inferred actions as inputs only"), so the default stays the paper's mask token.
 """
 
 from __future__ import annotations
