@@ -113,7 +113,7 @@ class Batch:
 
     obs: torch.Tensor  # (B, K, m) normalised o_t (0 on padding)
     prev_action: torch.Tensor  # (B, K, n) normalised ā_t = a_{t-1} (0 where missing; the model puts [M] there)
-    prev_has: torch.Tensor  # (B, K) bool: ā_t is real
+    prev_has: torch.Tensor  # (B, K) bool: ā_t is given (recorded or inferred), else [M]
     valid: torch.Tensor  # (B, K) bool: False = left padding before the episode start
     targets: torch.Tensor  # (B, L, m+n) what each token's output should be
     loss_mask: torch.Tensor  # (B, L, m+n) bool: which target elements are scored
@@ -164,7 +164,8 @@ class EpisodeWindows:
         else:
             self.obs, has, act = np.zeros((0, m), np.float32), np.zeros(0, bool), np.zeros((0, n), np.float32)
         self.action = np.where(has[:, None], act, 0.0).astype(np.float32)
-        self.has = has
+        self.has = has  # per step: an action is there (a previous-action input, real or inferred)
+        # per step: that action is a loss target (not an inputs-only label)
         if action_targets is None:
             self.target = has
         else:

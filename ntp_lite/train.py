@@ -4,7 +4,7 @@
 :mod:`ntp_lite.tokens`: AdamW, linear warm-up then cosine decay, gradient clipping. Joint training (default) uses
 every episode from the start; staged training first pre-trains on observation prediction over all episodes, then
 fine-tunes with actions on the complete ones (paper "Joint training"; with ``action_free_actions =
-"inverse_dynamics"`` the labelled episodes count as complete).
+"inverse_dynamics"`` the labelled episodes count as complete, with ``"inverse_dynamics_inputs"`` they do not).
 
 Validation is episode-level: held-out teacher episodes (episodes marked ``split = "val"`` in the dataset when
 there are any), else held-out episodes of any complete source. Its metric is the paper's prediction error: the
@@ -51,7 +51,7 @@ from ntp_lite.config import (
     to_dict,
     write_config_json,
 )
-from ntp_lite.inverse_dynamics import InverseDynamics, action_targets
+from ntp_lite.inverse_dynamics import INPUTS_ONLY, InverseDynamics, action_targets
 from ntp_lite.layout import mirror_action, mirror_obs
 from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
@@ -104,7 +104,7 @@ class TrainConfig(Presets):
     # then count as complete everywhere: in the action loss, the action statistics and a staged run's fine-tuning;
     # or "inverse_dynamics_inputs" (opt-in, a DEPARTURE): the inferred actions replace [M] on the previous-action
     # inputs only, their targets stay out of the loss and the statistics and fine-tuning are the mask token's
-    action_free_actions: str = param("mask", choices=("mask", "inverse_dynamics", "inverse_dynamics_inputs"),
+    action_free_actions: str = param("mask", choices=("mask", "inverse_dynamics", INPUTS_ONLY),
                                      added=True)
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
@@ -397,7 +397,9 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
         train_eps = [inverse.label(e, cfg.action_free_actions == "inverse_dynamics") for e in train_eps]
     if cfg.mirror_augment:
         train_eps = train_eps + [mirror_episode(e) for e in train_eps]
-    targets = action_targets(train_eps)
+    # whether each episode's actions are loss targets: only inputs-only labels are not (a dataset's stored meta
+    # decides nothing in the other modes)
+    targets = action_targets(train_eps) if cfg.action_free_actions == INPUTS_ONLY else [True] * len(train_eps)
     # the action statistics and the fine-tuning stage are the action targets' (inputs-only labels are neither)
     normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
                                            for e, t in zip(train_eps, targets, strict=True)])
@@ -471,7 +473,7 @@ class RunData:
     """The windows one run trains and validates on, fixed before its first step."""
 
     windows: EpisodeWindows  # training windows (every episode)
-    finetune: EpisodeWindows  # the fine-tuning stage's (episodes with actions only); ``windows`` when not staged
+    finetune: EpisodeWindows  # the fine-tuning stage's (episodes whose actions are targets); ``windows`` if joint
     val: EpisodeWindows
     val_idx: np.ndarray  # the validation windows used (a fixed, seeded subset when there are more)
     normalizer: Normalizer
@@ -594,7 +596,7 @@ def mask_token_summary(model: NTPTransformer, windows: EpisodeWindows, n: int = 
     ``cosine_to_mean_action``: direction of [M] against the mean normalised action; ``action_error_real`` and
     ``action_error_masked``: action MSE when the previous actions are given vs all replaced by [M]."""
     model.eval()
-    rows = np.flatnonzero(windows.has[windows.ends])
+    rows = np.flatnonzero(windows.target[windows.ends])
     idx = np.random.default_rng(seed).choice(rows, size=min(n, len(rows)), replace=False) if len(rows) else rows
     b = windows.batch(np.sort(idx))
     acts = model.bn_act(b.prev_action, b.prev_has)[b.prev_has]

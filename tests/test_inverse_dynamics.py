@@ -1,7 +1,9 @@
-"""Inferred actions for observation-only episodes (``TrainConfig.action_free_actions = "inverse_dynamics"``)."""
+"""Inferred actions for observation-only episodes (``TrainConfig.action_free_actions = "inverse_dynamics"``, and
+``"inverse_dynamics_inputs"``: as inputs only)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -70,9 +72,11 @@ def test_training_on_inferred_actions_differs_is_recorded_and_the_default_keeps_
     assert "action_free_actions" not in plain["train_config"]
 
 
-def test_inferred_actions_as_inputs_only_replace_the_mask_token_and_stay_out_of_the_loss(tmp_path: Path):
+@pytest.mark.parametrize("layout", [{}, {"token_layout": "separate"},
+                                    {"token_layout": "separate", "alignment": "nonaligned"}])
+def test_inferred_actions_as_inputs_only_are_inputs_and_never_targets(layout):
     from ntp_lite.inverse_dynamics import action_targets
-    from ntp_lite.model import ModelConfig
+    from ntp_lite.model import ModelConfig, ModelError
     from ntp_lite.tokens import EpisodeWindows, Normalizer
 
     complete, bare = toy_gait_episodes(6, 60, seed=1), toy_gait_episodes(3, 60, seed=2, with_actions=False)
@@ -80,17 +84,26 @@ def test_inferred_actions_as_inputs_only_replace_the_mask_token_and_stay_out_of_
     shown = [f.label(e, targets=False) for e in bare]
     assert action_targets(complete + shown) == [True] * 6 + [False] * 3
     assert action_targets([f.label(e) for e in bare]) == [True] * 3
-    mcfg = ModelConfig.tiny()
+    mcfg = dataclasses.replace(ModelConfig.tiny(), **layout)
     norm = Normalizer.from_episodes(complete + bare)
-    win = EpisodeWindows(complete + shown, mcfg, norm, action_targets(complete + shown))
+    eps = complete + shown
+    win = EpisodeWindows(eps, mcfg, norm, action_targets(eps))
+    as_targets = EpisodeWindows(eps, mcfg, norm)  # the same actions, all of them targets
     last = len(win) - 1  # a window of the last (labelled) episode
-    b = win.batch([last])
-    assert b.prev_has[0, -1]  # the inferred action is the input where [M] was
+    b, t = win.batch([last]), as_targets.batch([last])
+    assert b.prev_has[0, -1] and torch.equal(b.prev_action, t.prev_action)  # the inferred action where [M] was
     n = mcfg.action_dim
-    assert not b.loss_mask[..., -n:].any() and b.loss_mask[..., :-n].any()  # only its states are targets
-    with pytest.raises(Exception, match="action_targets: 2 flags for 9 episodes"):
-        EpisodeWindows(complete + shown, mcfg, norm, [True, False])
+    assert not b.loss_mask[..., -n:].any() and t.loss_mask[..., -n:].any()  # never an action target
+    assert torch.equal(b.loss_mask[..., :-n], t.loss_mask[..., :-n])  # its states are targets as before
+    first = win.batch(np.arange(8))  # complete episodes: flags all True change nothing
+    plain = as_targets.batch(np.arange(8))
+    assert all(torch.equal(getattr(first, k), getattr(plain, k)) for k in ("prev_action", "targets", "loss_mask"))
+    with pytest.raises(ModelError, match="action_targets: 2 flags for 9 episodes"):
+        EpisodeWindows(eps, mcfg, norm, [True, False])
 
+
+def test_training_on_inferred_inputs_only_keeps_the_masked_runs_statistics(tmp_path: Path):
+    complete, bare = toy_gait_episodes(6, 60, seed=1), toy_gait_episodes(3, 60, seed=2, with_actions=False)
     data = write_dataset(tmp_path / "toy", complete + bare, config={"generator": "toy_gait_episodes"})
     cfg = TrainConfig.tiny().replace(steps=6)
     runs = {m: train(cfg.replace(action_free_actions=m), [data], tmp_path / m, progress=False)

@@ -82,6 +82,7 @@ def test_study_cli(tmp_path, capsys):
     assert [r["loop"] for r in rows] == [True, True, True, False]  # the kit's recipe in its loop; the paper's alone
     assert rows[0]["selected_step"] is not None and rows[3]["selected_step"] is None
     assert rows[2]["val_prediction_error"] != rows[1]["val_prediction_error"]  # the staged row is its own model
+    assert studies.rows("action_free")[2].train["staged"] and not studies.rows("action_free")[1].train.get("staged")
     assert all(np.isfinite(r["protocol_tracking_error_mean"]) for r in rows)
     with pytest.raises(SystemExit):
         cli.main(["study", "everything", "--out", str(tmp_path)])
