@@ -80,6 +80,10 @@ class TrainConfig(Presets):
     grad_clip: float = param(1.0, ge=0)  # max global gradient norm; 0 disables
     staged: bool = False  # False: joint training; True: pre-train on observations, then fine-tune with actions
     pretrain_fraction: float = param(0.5, ge=0, le=1)  # share of the steps spent pre-training when staged
+    # share of every fine-tuning batch drawn from the observation-only episodes' windows (state loss only), the
+    # rest from the complete ones; 0: the paper's fine-tuning on complete episodes alone. Opt-in, a DEPARTURE:
+    # the fine-tuning on forward actions alone forgets the backward walking the pre-training learnt (research log)
+    finetune_observation_share: float = param(0.0, ge=0, lt=1, added=True)
     # share of the validation pool's episodes held out (0: no validation)
     val_fraction: float = param(0.1, ge=0, le=0.9)
     # validation windows (a fixed, seeded subset when there are more)
@@ -122,6 +126,9 @@ class TrainConfig(Presets):
     def _cross_checks(self) -> None:
         if not isinstance(self.model, ModelConfig):
             raise ConfigError(f"TrainConfig.model: expected a ModelConfig, got {type(self.model).__name__}")
+        if self.finetune_observation_share and not self.staged:
+            raise ConfigError(f"TrainConfig.finetune_observation_share: {self.finetune_observation_share!r} needs "
+                              f"staged training (staged=True); a joint run has no fine-tuning stage")
 
     @classmethod
     def tiny(cls) -> TrainConfig:
@@ -404,7 +411,14 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
                                            for e, t in zip(train_eps, targets, strict=True)])
     win = EpisodeWindows(train_eps, mcfg, normalizer, targets)
-    complete_eps = [e for e, t in zip(train_eps, targets, strict=True) if t and bool(np.any(e.has_action))]
+    is_complete = [t and bool(np.any(e.has_action)) for e, t in zip(train_eps, targets, strict=True)]
+    complete_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
+    # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'
+    finetune_eps = complete_eps + ([e for e, c in zip(train_eps, is_complete, strict=True) if not c]
+                                   if cfg.finetune_observation_share else [])
+    if cfg.finetune_observation_share and len(finetune_eps) == len(complete_eps):
+        raise TrainError(f"{[str(d.root) for d in datasets]}: TrainConfig.finetune_observation_share is "
+                         f"{cfg.finetune_observation_share!r} but no training episode is observation-only")
     val_win = EpisodeWindows(val_eps, mcfg, normalizer)
     val_idx = np.arange(len(val_win))
     if len(val_idx) > cfg.val_max_windows:
@@ -412,7 +426,11 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     if len(win) == 0:
         raise TrainError(f"{[str(d.root) for d in datasets]}: episodes are too short to make a window "
                          f"(need at least 2 frames)")
-    data = RunData(windows=win, finetune=EpisodeWindows(complete_eps, mcfg, normalizer) if cfg.staged else win,
+    finetune = win
+    if cfg.staged:
+        finetune = EpisodeWindows(finetune_eps, mcfg, normalizer,
+                                  [True] * len(complete_eps) + [False] * (len(finetune_eps) - len(complete_eps)))
+    data = RunData(windows=win, finetune=finetune, finetune_complete=sum(len(e.obs) - 1 for e in complete_eps),
                    val=val_win, val_idx=val_idx, normalizer=normalizer, train_episodes=len(train_eps),
                    val_episodes=len(val_eps), val_source=val_source, summary=data_summary(datasets))
 
@@ -473,7 +491,10 @@ class RunData:
     """The windows one run trains and validates on, fixed before its first step."""
 
     windows: EpisodeWindows  # training windows (every episode)
-    finetune: EpisodeWindows  # the fine-tuning stage's (episodes whose actions are targets); ``windows`` if joint
+    # the fine-tuning stage's: the episodes whose actions are targets (their windows first, ``finetune_complete``
+    # of them), then any observation-only ones (``TrainConfig.finetune_observation_share``); ``windows`` if joint
+    finetune: EpisodeWindows
+    finetune_complete: int
     val: EpisodeWindows
     val_idx: np.ndarray  # the validation windows used (a fixed, seeded subset when there are more)
     normalizer: Normalizer
@@ -512,7 +533,13 @@ def _step_batch(cfg: TrainConfig, data: RunData, step: int, proc: Process) -> Ba
     ``action_input_noise`` (the targets stay clean)."""
     stage = stage_at(cfg, step)
     w = data.finetune if stage == "finetune" else data.windows
-    idx = np.random.default_rng([cfg.seed, step]).integers(0, len(w), cfg.batch_size)
+    rng = np.random.default_rng([cfg.seed, step])
+    if stage == "finetune" and cfg.finetune_observation_share:
+        k = round(cfg.finetune_observation_share * cfg.batch_size)  # observation-only windows, the batch's last
+        n = data.finetune_complete
+        idx = np.concatenate([rng.integers(0, n, cfg.batch_size - k), rng.integers(n, len(w), k)])
+    else:
+        idx = rng.integers(0, len(w), cfg.batch_size)
     b = w.batch(idx[proc.rank::proc.world], predict_actions=stage != "pretrain").to(proc.device)
     if cfg.action_input_noise > 0:
         g = torch.Generator().manual_seed(int(np.random.default_rng([cfg.seed, step, 3]).integers(2**62)))

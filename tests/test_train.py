@@ -167,6 +167,37 @@ def test_staged_training_pretrains_on_observations_then_fine_tunes(tmp_path, dat
     assert r.val_prediction_error is not None
 
 
+def test_fine_tuning_share_draws_that_many_observation_only_windows(tmp_path, data):
+    from ntp_lite.train import Process, RunData, _step_batch
+
+    eps = open_dataset(data).episodes
+    complete = [e for e in eps if e.has_action.any()]
+    other = [e for e in eps if not e.has_action.any()]
+    cfg = TrainConfig.tiny().replace(steps=20, staged=True, batch_size=16, finetune_observation_share=0.25)
+    norm = Normalizer.from_episodes(eps)
+    ft = EpisodeWindows(complete + other, cfg.model, norm, [True] * len(complete) + [False] * len(other))
+    n_complete = len(EpisodeWindows(complete, cfg.model, norm))
+    rd = RunData(windows=ft, finetune=ft, finetune_complete=n_complete, val=ft, val_idx=np.arange(1),
+                 normalizer=norm, train_episodes=len(eps), val_episodes=0, val_source="", summary=[])
+    m = cfg.model.obs_dim
+    for step in (15, 19):  # fine-tuning steps: 4 of the 16 windows are observation-only (no action target)
+        b = _step_batch(cfg, rd, step, Process(torch.device("cpu")))
+        no_action = ~b.loss_mask[..., m:].any(dim=(1, 2))
+        assert no_action.tolist() == [False] * 12 + [True] * 4
+        assert b.loss_mask[..., :m].any(dim=(1, 2)).all()  # every window trains the state prediction
+    r = train(cfg, [data], tmp_path / "share", progress=False)
+    plain = train(cfg.replace(finetune_observation_share=0.0), [data], tmp_path / "plain", progress=False)
+    assert Path(r.checkpoint).read_bytes() != Path(plain.checkpoint).read_bytes()
+    _, _, meta = load_checkpoint(r.checkpoint)
+    assert meta["train_config"]["finetune_observation_share"] == 0.25
+    with pytest.raises(ConfigError, match="finetune_observation_share.*staged"):
+        TrainConfig.tiny().replace(finetune_observation_share=0.25)
+    only_complete = write_dataset(tmp_path / "complete", toy_gait_episodes(4, 60, seed=3), config={"g": "toy"})
+    with pytest.raises(TrainError, match="finetune_observation_share.*no training episode is observation-only"):
+        train(cfg, [only_complete], tmp_path / "none", progress=False)
+    assert not (tmp_path / "none").exists()
+
+
 def test_learning_rate_warms_up_then_decays():
     cfg = TrainConfig.tiny().replace(steps=100, warmup_steps=10, lr=1e-3, min_lr_ratio=0.1)
     lrs = [learning_rate(cfg, s) for s in range(100)]
