@@ -190,14 +190,28 @@ def _jsonish(v: Any) -> Any:
     return tuple(_jsonish(x) for x in v) if isinstance(v, list) else v
 
 
+def _as_floats_like(current: Any, value: Any) -> Any:
+    """``value`` with an int made a float where ``current`` holds a float (in a tuple: element by element, or every
+    element when ``current`` holds only floats): 0 and 0.0 are one config, and must be one config hash."""
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(current, tuple) and isinstance(value, tuple):
+        if current and all(isinstance(c, float) for c in current):
+            return tuple(_as_floats_like(0.0, v) for v in value)
+        if len(current) == len(value):
+            return tuple(_as_floats_like(c, v) for c, v in zip(current, value, strict=True))
+    return value
+
+
 def override(cfg: C, changes: dict[str, Any] | None, *, where: str = "", _path: str = "") -> C:
     """``cfg`` with ``changes``: the kit's one way to say how a config differs from a preset.
 
     Keys are field names or dotted paths into nested configs (``"teacher.hurry_after_steps"``, ``"model.context"``);
     a nested config's value may also be a dict of its own changes (``{"envelope": {"hi": [0.7, 0.15, 0.5]}}``). JSON
-    lists become tuples, and an int given for a float field becomes a float, so a recipe written as JSON makes the same
-    config (and config hash) as one written in Python. An unknown field is a :class:`ConfigError` naming its path
-    (after ``where``, e.g. the flag it came from); values are checked by the config itself."""
+    lists become tuples, and an int given for a float (or a tuple of floats) becomes a float, so a recipe written as
+    JSON, or with 0 for 0.0, makes the same config (and config hash) as one written in Python. An unknown field is a
+    :class:`ConfigError` naming its path (after ``where``, e.g. the flag it came from); values are checked by the
+    config itself."""
     if not changes:
         return cfg
     nested: dict[str, dict[str, Any]] = {}
@@ -217,11 +231,7 @@ def override(cfg: C, changes: dict[str, Any] | None, *, where: str = "", _path: 
             raise ConfigError(f"{where}{path}{name}: no such field; expected one of {sorted(names)}")
     out = {}
     for name, value in flat.items():
-        current = getattr(cfg, name)
-        value = _jsonish(value)
-        if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        out[name] = value
+        out[name] = _as_floats_like(getattr(cfg, name), _jsonish(value))
     for name, sub in nested.items():
         current = getattr(cfg, name)
         if not (dataclasses.is_dataclass(current) and not isinstance(current, type)):

@@ -92,6 +92,11 @@ def test_override_is_one_dialect_for_paths_nested_dicts_and_json():
     json_fb = override(CommandFeedback(), parse_set(["turn_in_s=2", "envelope.hi=[0.7, 0.15, 0.5]"]))
     py_fb = override(CommandFeedback(), {"turn_in_s": 2.0, "envelope": {"hi": (0.7, 0.15, 0.5)}})
     assert json_fb == py_fb and config_hash(json_fb) == config_hash(py_fb)  # 2 and 2.0 are one recipe
+    # ints inside tuples of floats too, whatever the tuple's length (the rollouts' noise levels, a command mean)
+    ints = override(base, {"action_noise_levels": [0, 0.01, 1], "commands": {"mean": [0.45, 0, 0]}})
+    floats = override(base, {"action_noise_levels": [0.0, 0.01, 1.0], "commands": {"mean": [0.45, 0.0, 0.0]}})
+    assert config_hash(ints) == config_hash(floats) and ints.action_noise_levels == (0.0, 0.01, 1.0)
+    assert all(type(v) is float for v in (*ints.action_noise_levels, *ints.commands.mean))
     for bad, says in (({"teacher.nope": 1}, "RolloutConfig.teacher.nope: no such field"),
                       ({"episodes.x": 1}, "RolloutConfig.episodes: not a nested config"),
                       ({"episodes": 0}, "where: RolloutConfig.episodes: expected an int >= 1")):
