@@ -527,7 +527,7 @@ def _resume(workdir: Path, model, opt, run_hash: str) -> int:
     return int(meta["step"])
 
 
-def _step_batch(cfg: TrainConfig, data: RunData, step: int, proc: Process) -> Batch:
+def step_batch(cfg: TrainConfig, data: RunData, step: int, proc: Process) -> Batch:
     """This process's slice of step ``step``'s batch: windows drawn by a generator seeded by (seed, step), so a
     resumed run or one split over torchrun processes sees the same batches; the previous-action inputs carry
     ``action_input_noise`` (the targets stay clean)."""
@@ -575,7 +575,7 @@ def _train_loop(cfg: TrainConfig, workdir: Path, data: RunData, proc: Process, r
         stage, lr = stage_at(cfg, step), learning_rate(cfg, step)
         for g in opt.param_groups:
             g["lr"] = lr
-        b = _step_batch(cfg, data, step, proc)
+        b = step_batch(cfg, data, step, proc)
         torch.manual_seed(cfg.seed * 1_000_003 + step * 7919 + proc.rank)  # dropout stream: a function of the step
         last_loss = float(train_step(model, opt, b, cfg, proc.world))
         train_time += time.perf_counter() - t0

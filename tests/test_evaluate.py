@@ -94,7 +94,10 @@ def test_teacher_evaluation_on_two_tiny_episodes():
     assert np.all(res.paths[:, -1, 0] > 0.1)  # it did walk forward
     s = res.summary(cfg.bootstrap)
     assert s["episodes"] == 2 and s["falls"] == 0 and s["fall_rate"] == 0.0
-    assert s["tracking_error_ci95"][0] <= s["tracking_error_mean"] <= s["tracking_error_ci95"][1]
+    # the percentile bootstrap of two episodes' mean: resampled means are e1, (e1 + e2) / 2 or e2, a quarter of
+    # them at each end, so its 95 % interval is exactly [min, max]
+    assert s["tracking_error_mean"] == pytest.approx(res.errors.mean())
+    assert s["tracking_error_ci95"] == pytest.approx([res.errors.min(), res.errors.max()])
     from ntp_lite.evaluate.metrics import SUMMARY_KEYS
 
     assert tuple(s) == SUMMARY_KEYS  # the one list of summary keys (student_lever copies them by it)

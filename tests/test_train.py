@@ -168,7 +168,7 @@ def test_staged_training_pretrains_on_observations_then_fine_tunes(tmp_path, dat
 
 
 def test_fine_tuning_share_draws_that_many_observation_only_windows(tmp_path, data):
-    from ntp_lite.train import Process, RunData, _step_batch
+    from ntp_lite.train import Process, RunData, step_batch
 
     eps = open_dataset(data).episodes
     complete = [e for e in eps if e.has_action.any()]
@@ -181,7 +181,7 @@ def test_fine_tuning_share_draws_that_many_observation_only_windows(tmp_path, da
                  normalizer=norm, train_episodes=len(eps), val_episodes=0, val_source="", summary=[])
     m = cfg.model.obs_dim
     for step in (15, 19):  # fine-tuning steps: 4 of the 16 windows are observation-only (no action target)
-        b = _step_batch(cfg, rd, step, Process(torch.device("cpu")))
+        b = step_batch(cfg, rd, step, Process(torch.device("cpu")))
         no_action = ~b.loss_mask[..., m:].any(dim=(1, 2))
         assert no_action.tolist() == [False] * 12 + [True] * 4
         assert b.loss_mask[..., :m].any(dim=(1, 2)).all()  # every window trains the state prediction
