@@ -30,7 +30,7 @@ import torch
 
 from ntp_lite.config import NtpLiteError
 from ntp_lite.dataset import Episode, compute_stats
-from ntp_lite.layout import ACTION_DIM, OBS_FIELDS, TASKS
+from ntp_lite.layout import ACTION_DIM, DT, OBS_FIELDS, TASKS
 from ntp_lite.model import ModelConfig, ModelError, masked_sq
 
 STD_FLOOR = 1e-2  # a feature constant in the training data (e.g. a lateral command of 0) is not blown up
@@ -263,7 +263,7 @@ def toy_gait_episodes(n: int, T: int = 120, seed: int = 0, with_actions: bool = 
     amp = rng.uniform(0.1, 0.5, ACTION_DIM)
     offset = rng.uniform(-np.pi, np.pi, ACTION_DIM)
     episodes = []
-    dt = 0.02
+    dt = DT
     for i in range(n):
         vx, yaw = rng.uniform(0.35, 0.7), rng.uniform(-0.4, 0.4)
         omega = 2 * np.pi * (1.2 + vx)  # [rad/s] gait phase rate grows with speed

@@ -53,7 +53,7 @@ from ntp_lite.config import (
 )
 from ntp_lite.inverse_dynamics import INPUTS_ONLY, InverseDynamics, action_targets
 from ntp_lite.layout import mirror_action, mirror_obs
-from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_mse
+from ntp_lite.model import ModelConfig, ModelError, NTPTransformer
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -731,4 +731,4 @@ def run(cfg: TrainConfig, out: str | Path, *, seed: int | None = None, jobs: int
 
 __all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "run", "train", "train_step", "make_optimizer",
            "validation_error", "learning_rate", "split_episodes", "with_seed", "save_checkpoint", "load_model",
-           "check_data_fits", "masked_mse", "mask_token_summary"]
+           "check_data_fits", "mask_token_summary"]

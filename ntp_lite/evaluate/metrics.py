@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from ntp_lite.layout import DT
+
 
 def reference_path(command, steps: int, dt: float, xy0, yaw0: float) -> np.ndarray:
     """x*(t) for t = 0, dt, …: integrates a constant (vx, vy, yaw rate) from (xy0, yaw0). Shape (steps, 2)."""
@@ -40,7 +42,7 @@ class EvalResult:
     joint_vel: np.ndarray  # (N, T, 20)
     feet: np.ndarray  # (N, T, 2, 3) foot-site positions [m]
     contact: np.ndarray  # (N, T, 2) bool, foot touching the floor
-    dt: float = 0.02
+    dt: float = DT  # the control step [s]
 
     @property
     def commands(self) -> np.ndarray:
