@@ -290,7 +290,7 @@ def test_a_binned_student_trains_and_acts(tmp_path):
     cfg = TrainConfig.tiny().replace(model=ModelConfig.tiny().replace(head="binned", bins=21), steps=40)
     res = train(cfg, [root], tmp_path / "run", progress=False)
     losses = np.loadtxt(res.log, delimiter=",", skiprows=1, usecols=3)
-    assert losses[-1] < losses[0] and res.val_prediction_error is not None
+    assert losses[-1] < losses[0] and np.isfinite(res.val_prediction_error)
     policy = StudentPolicy.from_checkpoint(res.checkpoint)
     policy.reset(2)
     obs = np.stack([e.obs[:5] for e in toy_gait_episodes(2, 60, seed=5)], axis=1)  # (5 steps, 2 streams, m)

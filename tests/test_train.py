@@ -22,6 +22,8 @@ from ntp_lite.model import ModelConfig, NTPTransformer, masked_mse
 from ntp_lite.policy import load_checkpoint
 from ntp_lite.tokens import EpisodeWindows, Normalizer, toy_gait_episodes
 from ntp_lite.train import (
+    Process,
+    RunData,
     TrainConfig,
     TrainError,
     check_data_fits,
@@ -30,6 +32,7 @@ from ntp_lite.train import (
     save_checkpoint,
     split_episodes,
     stage_bounds,
+    step_batch,
     train,
     validation_error,
 )
@@ -164,21 +167,32 @@ def test_staged_training_pretrains_on_observations_then_fine_tunes(tmp_path, dat
     r = train(cfg, [data], tmp_path / "staged", progress=False)
     stages = [row["stage"] for row in _log(tmp_path / "staged")]
     assert stages == ["pretrain", "pretrain", "finetune", "finetune"]
-    assert r.val_prediction_error is not None
+    assert np.isfinite(r.val_prediction_error)
+    # pre-training batches hold no action target; fine-tuning batches hold complete windows only (all with targets)
+    eps = open_dataset(data).episodes
+    rd = _run_data([e for e in eps if e.has_action.any()], [e for e in eps if not e.has_action.any()], cfg, 0.0)
+    m, proc = cfg.model.obs_dim, Process(torch.device("cpu"))
+    assert not step_batch(cfg, rd, 3, proc).loss_mask[..., m:].any()
+    assert step_batch(cfg, rd, 13, proc).loss_mask[..., m:].any(dim=(1, 2)).all()
+
+
+def _run_data(complete, other, cfg, share):
+    """The windows ``train`` builds for a staged run: every episode's, and the fine-tuning stage's."""
+    norm = Normalizer.from_episodes(complete + other)
+    every = EpisodeWindows(complete + other, cfg.model, norm)
+    ft = EpisodeWindows(complete + (other if share else []), cfg.model, norm,
+                        [True] * len(complete) + [False] * (len(other) if share else 0))
+    return RunData(windows=every, finetune=ft, finetune_complete=len(EpisodeWindows(complete, cfg.model, norm)),
+                   val=every, val_idx=np.arange(1), normalizer=norm, train_episodes=len(complete) + len(other),
+                   val_episodes=0, val_source="", summary=[])
 
 
 def test_fine_tuning_share_draws_that_many_observation_only_windows(tmp_path, data):
-    from ntp_lite.train import Process, RunData, step_batch
-
     eps = open_dataset(data).episodes
     complete = [e for e in eps if e.has_action.any()]
     other = [e for e in eps if not e.has_action.any()]
     cfg = TrainConfig.tiny().replace(steps=20, staged=True, batch_size=16, finetune_observation_share=0.25)
-    norm = Normalizer.from_episodes(eps)
-    ft = EpisodeWindows(complete + other, cfg.model, norm, [True] * len(complete) + [False] * len(other))
-    n_complete = len(EpisodeWindows(complete, cfg.model, norm))
-    rd = RunData(windows=ft, finetune=ft, finetune_complete=n_complete, val=ft, val_idx=np.arange(1),
-                 normalizer=norm, train_episodes=len(eps), val_episodes=0, val_source="", summary=[])
+    rd = _run_data(complete, other, cfg, cfg.finetune_observation_share)
     m = cfg.model.obs_dim
     for step in (15, 19):  # fine-tuning steps: 4 of the 16 windows are observation-only (no action target)
         b = step_batch(cfg, rd, step, Process(torch.device("cpu")))
