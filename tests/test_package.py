@@ -52,6 +52,24 @@ def test_a_submodules_name_on_the_package_is_that_submodule(module):
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
+def test_no_package_exports_a_name_of_one_of_its_submodules_for_something_else():
+    """The same rule for every subpackage (``ntp_lite.dataset``, ``ntp_lite.retarget``, …): once its modules are
+    imported, each submodule's name on the package is that submodule."""
+    import pkgutil
+
+    packages = [ntp_lite] + [importlib.import_module(f"ntp_lite.{m.name}")
+                             for m in pkgutil.iter_modules(ntp_lite.__path__) if m.ispkg]
+    clashes = []
+    for pkg in packages:
+        for m in pkgutil.iter_modules(pkg.__path__):
+            if m.name == "__main__":  # the command line runs on import
+                continue
+            module = importlib.import_module(f"{pkg.__name__}.{m.name}")
+            if getattr(pkg, m.name) is not module:
+                clashes.append(f"{pkg.__name__}.{m.name}")
+    assert not clashes, clashes
+
+
 def test_module_help():
     out = subprocess.run([sys.executable, "-m", "ntp_lite", "--help"], cwd=REPO, capture_output=True,
                          text=True, timeout=300)
