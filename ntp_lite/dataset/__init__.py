@@ -54,13 +54,13 @@ from ntp_lite.dataset.format import (  # noqa: F401
     feature_spec,
     kit_version,
 )
-from ntp_lite.dataset.generate import (  # noqa: F401
+from ntp_lite.dataset.read import (  # noqa: F401
+    open_dataset,
+)
+from ntp_lite.dataset.sharded import (  # noqa: F401
     GenerateResult,
     finalize,
     generate,
-)
-from ntp_lite.dataset.read import (  # noqa: F401
-    open_dataset,
 )
 from ntp_lite.dataset.stats import (  # noqa: F401
     combined_stats,
