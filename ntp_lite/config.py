@@ -191,13 +191,16 @@ def _jsonish(v: Any) -> Any:
 
 
 def _as_floats_like(current: Any, value: Any) -> Any:
-    """``value`` with an int made a float where ``current`` holds a float (in a tuple: element by element, or every
-    element when ``current`` holds only floats): 0 and 0.0 are one config, and must be one config hash."""
+    """``value`` with an int made a float where ``current`` holds a float (in a tuple: element by element; every
+    element when ``current`` holds only floats; each like the first when it holds tuples): 0 and 0.0 are one config,
+    and must be one config hash."""
     if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if isinstance(current, tuple) and isinstance(value, tuple):
         if current and all(isinstance(c, float) for c in current):
             return tuple(_as_floats_like(0.0, v) for v in value)
+        if current and all(isinstance(c, tuple) for c in current):  # e.g. a list of commands: each like the first
+            return tuple(_as_floats_like(current[0], v) for v in value)
         if len(current) == len(value):
             return tuple(_as_floats_like(c, v) for c, v in zip(current, value, strict=True))
     return value

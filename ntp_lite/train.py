@@ -126,9 +126,17 @@ class TrainConfig(Presets):
     def _cross_checks(self) -> None:
         if not isinstance(self.model, ModelConfig):
             raise ConfigError(f"TrainConfig.model: expected a ModelConfig, got {type(self.model).__name__}")
-        if self.finetune_observation_share and not self.staged:
-            raise ConfigError(f"TrainConfig.finetune_observation_share: {self.finetune_observation_share!r} needs "
-                              f"staged training (staged=True); a joint run has no fine-tuning stage")
+        share = self.finetune_observation_share
+        if share and not self.staged:
+            raise ConfigError(f"TrainConfig.finetune_observation_share: {share!r} needs staged training "
+                              f"(staged=True); a joint run has no fine-tuning stage")
+        if share and not 0 < round(share * self.batch_size) < self.batch_size:
+            raise ConfigError(f"TrainConfig.finetune_observation_share: {share!r} of a batch of {self.batch_size} is "
+                              f"{round(share * self.batch_size)} windows; expected at least one and fewer than all")
+        if share and (self.model.loss != "state_action" or self.action_free_actions == "inverse_dynamics"):
+            raise ConfigError(f"TrainConfig.finetune_observation_share: {share!r} needs observation-only windows "
+                              f"that train the state prediction (model.loss 'state_action', action_free_actions not "
+                              f"'inverse_dynamics'), got {self.model.loss!r} and {self.action_free_actions!r}")
 
     @classmethod
     def tiny(cls) -> TrainConfig:
@@ -416,9 +424,10 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'
     finetune_eps = complete_eps + ([e for e, c in zip(train_eps, is_complete, strict=True) if not c]
                                    if cfg.finetune_observation_share else [])
-    if cfg.finetune_observation_share and len(finetune_eps) == len(complete_eps):
+    if cfg.finetune_observation_share and sum(len(e.obs) > 1 for e in finetune_eps[len(complete_eps):]) == 0:
         raise TrainError(f"{[str(d.root) for d in datasets]}: TrainConfig.finetune_observation_share is "
-                         f"{cfg.finetune_observation_share!r} but no training episode is observation-only")
+                         f"{cfg.finetune_observation_share!r} but no training episode is observation-only "
+                         f"(with a window)")
     val_win = EpisodeWindows(val_eps, mcfg, normalizer)
     val_idx = np.arange(len(val_win))
     if len(val_idx) > cfg.val_max_windows:
@@ -430,7 +439,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     if cfg.staged:
         finetune = EpisodeWindows(finetune_eps, mcfg, normalizer,
                                   [True] * len(complete_eps) + [False] * (len(finetune_eps) - len(complete_eps)))
-    data = RunData(windows=win, finetune=finetune, finetune_complete=sum(len(e.obs) - 1 for e in complete_eps),
+    data = RunData(windows=win, finetune=finetune, finetune_complete=sum(max(len(e.obs) - 1, 0) for e in complete_eps),
                    val=val_win, val_idx=val_idx, normalizer=normalizer, train_episodes=len(train_eps),
                    val_episodes=len(val_eps), val_source=val_source, summary=data_summary(datasets))
 

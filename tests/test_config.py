@@ -97,6 +97,10 @@ def test_override_is_one_dialect_for_paths_nested_dicts_and_json():
     floats = override(base, {"action_noise_levels": [0.0, 0.01, 1.0], "commands": {"mean": [0.45, 0.0, 0.0]}})
     assert config_hash(ints) == config_hash(floats) and ints.action_noise_levels == (0.0, 0.01, 1.0)
     assert all(type(v) is float for v in (*ints.action_noise_levels, *ints.commands.mean))
+    from ntp_lite.evaluate import EvalConfig
+
+    cmds = override(EvalConfig(), {"unseen_commands": [[-1, 0, 0]]})  # a tuple of tuples, another length
+    assert config_hash(cmds) == config_hash(override(EvalConfig(), {"unseen_commands": [[-1.0, 0.0, 0.0]]}))
     for bad, says in (({"teacher.nope": 1}, "RolloutConfig.teacher.nope: no such field"),
                       ({"episodes.x": 1}, "RolloutConfig.episodes: not a nested config"),
                       ({"episodes": 0}, "where: RolloutConfig.episodes: expected an int >= 1")):

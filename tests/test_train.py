@@ -206,6 +206,16 @@ def test_fine_tuning_share_draws_that_many_observation_only_windows(tmp_path, da
     assert meta["train_config"]["finetune_observation_share"] == 0.25
     with pytest.raises(ConfigError, match="finetune_observation_share.*staged"):
         TrainConfig.tiny().replace(finetune_observation_share=0.25)
+    for bad in ({"finetune_observation_share": 0.01}, {"finetune_observation_share": 0.99},  # 0 or 16 of 16
+                {"action_free_actions": "inverse_dynamics"}, {"model": cfg.model.replace(loss="action_only")}):
+        with pytest.raises(ConfigError, match="finetune_observation_share"):
+            cfg.replace(**bad)
+    # share 0: the fine-tuning batch is the plain draw over the complete windows (runs made before the share)
+    plain_cfg = cfg.replace(finetune_observation_share=0.0)
+    rd0 = _run_data(complete, other, plain_cfg, 0.0)
+    idx = np.random.default_rng([plain_cfg.seed, 15]).integers(0, len(rd0.finetune), plain_cfg.batch_size)
+    torch.testing.assert_close(step_batch(plain_cfg, rd0, 15, Process(torch.device("cpu"))).obs,
+                               rd0.finetune.batch(idx).obs)
     only_complete = write_dataset(tmp_path / "complete", toy_gait_episodes(4, 60, seed=3), config={"g": "toy"})
     with pytest.raises(TrainError, match="finetune_observation_share.*no training episode is observation-only"):
         train(cfg, [only_complete], tmp_path / "none", progress=False)
