@@ -340,6 +340,10 @@ def test_command_feedback_corrects_the_command_the_student_sees_by_its_error_to_
     for fb, yaw in ((now, 0.0), (steer, -2.0 * np.arctan(0.05 / 0.6))):
         seen = standing([(0.5, 0.0, 0.0)], fb, shift=0.05)[3][-1, 0]
         assert seen[2] == pytest.approx(yaw, abs=1e-4) and seen[1] == pytest.approx(-0.3 * 0.05, abs=1e-4)
+    # ... and walking backward it turns the other way (left), which carries it back toward the path: the robot
+    # starts 2 cm left of the path, and it lags the path, which runs backward (no forward correction passes)
+    seen = standing([(-0.25, 0.0, 0.0)], steer, shift=0.02)[3][-1, 0]
+    assert seen[2] == pytest.approx(2.0 * np.arctan(0.02 / 0.35), abs=1e-4) and seen[0] == pytest.approx(-0.25)
     # turning in: the commanded yaw rate the student sees grows from 0 over turn_in_s (heading loop off here)
     turn_in = dataclasses.replace(now, gain_yaw=0.0, turn_in_s=0.4)
     seen = standing([(0.5, 0.0, 0.3)], turn_in)[3][:, 0, 2]

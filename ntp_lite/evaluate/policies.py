@@ -86,8 +86,10 @@ class CommandFeedback(Validated):
     limit_xy: float = param(0.15, ge=0, unit="m/s")  # the largest correction of vx and of vy
     limit_yaw: float = param(0.25, ge=0, unit="rad/s")  # the largest correction of the yaw rate
     # steering toward the path (the Stanley rule of path following): the heading error the yaw loop corrects gains
-    # atan(k · e_lateral / (|v_x| + 0.1 m/s)), so a sideways drift that no sideways command undoes is turned into
-    # (steady state: a lateral error of drift / k); 0 = off
+    # sign(v_x) · atan(k · e_lateral / (|v_x| + 0.1 m/s)), so a sideways drift that no sideways command undoes is
+    # turned into (steady state: a lateral error of drift / k); 0 = off. The sign: a robot walking backward that
+    # turned toward its path would walk away from it (until December 2026 the rule ignored it, and every backward
+    # command in the loop steered away from its path)
     lateral_steer: float = param(1.0, ge=0, unit="1/s")
     # the commanded yaw rate the student sees grows linearly from 0 over this time from the start (the heading it
     # lags is then the loop's to catch up): the students' falls are fast turning starts, where the teacher's data is
@@ -143,7 +145,10 @@ class FeedbackPolicy:
         c, s = np.cos(psi), np.sin(psi)
         f = self.config
         lateral = -s * d[:, 0] + c * d[:, 1]
-        steer = np.arctan(f.lateral_steer * lateral / (np.abs(cmd[:, 0]) + 0.1))
+        # walking backward, a turn toward the path carries the robot away from it: the steer's sign follows the
+        # commanded direction of travel (forward when vx = 0)
+        back = np.where(cmd[:, 0] < 0, -1.0, 1.0)
+        steer = back * np.arctan(f.lateral_steer * lateral / (np.abs(cmd[:, 0]) + 0.1))
         err = np.stack([c * d[:, 0] + s * d[:, 1], lateral, np.angle(np.exp(1j * (self.psi_ref - psi))) + steer],
                        axis=1)
         t = self.ticks * dt  # time of this tick into the episode [s]
