@@ -448,9 +448,11 @@ def table(summary: dict):
     df = pd.DataFrame(by_row(summary["rows"])).set_index("row")
     df = df[["training_seeds", "protocol_tracking_error_mean", "protocol_tracking_error_min",
              "protocol_tracking_error_max", "protocol_falls", "protocol_episodes", "val_prediction_error"]]
-    for col in ("command_tracking_error_mean", "command_falls"):
+    for col in ("command_tracking_error_mean", "command_falls"):  # a withdrawn measurement (None) is left out
         if any(col in r for r in summary["rows"]):
-            df[col] = [np.mean([r[col] for r in summary["rows"] if r["row"] == name]) for name in df.index]
+            vals = [[r[col] for r in summary["rows"] if r["row"] == name and r.get(col) is not None]
+                    for name in df.index]
+            df[col] = [np.mean(v) if v else None for v in vals]
     if summary["study"] == "ablations":
         df["paper: tracking / prediction"] = [PAPER_ABLATIONS.get(name, "") for name in df.index]
     return df

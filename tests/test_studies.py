@@ -133,3 +133,16 @@ def test_study_cli_rejects_bad_seeds_and_executors(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and flag in err[0], err
     assert not any(tmp_path.iterdir())
+
+
+def test_the_table_leaves_a_withdrawn_measurement_out_of_a_rows_mean():
+    """A shipped row whose command cells were withdrawn (None) does not enter the mean over its seeds; a row with
+    only withdrawn cells shows none."""
+    base = {"protocol_tracking_error_mean": 0.3, "protocol_falls": 0, "protocol_episodes": 245,
+            "val_prediction_error": 0.1}
+    rows = [{**base, "row": "a", "training_seed": 0, "command_falls": 4, "command_tracking_error_mean": 0.5},
+            {**base, "row": "a", "training_seed": 1, "command_falls": None, "command_tracking_error_mean": None},
+            {**base, "row": "b", "training_seed": 0, "command_falls": None, "command_tracking_error_mean": None}]
+    df = studies.table({"study": "action_free", "rows": rows})
+    assert df.loc["a", "command_falls"] == 4 and df.loc["a", "command_tracking_error_mean"] == 0.5
+    assert df.loc["b", "command_falls"] is None or np.isnan(df.loc["b", "command_falls"])
