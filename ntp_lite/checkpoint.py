@@ -3,7 +3,8 @@
 ``model.safetensors`` (deployable) holds the model's tensors and, under the metadata key :data:`META_KEY`, sorted-key
 JSON with ``format`` (:data:`FORMAT`), ``model_config``, ``train_config``, the normalisation ``stats``, ``step``,
 ``config_hash`` and what the trainer adds (e.g. ``data``). ``train_state.safetensors`` (for resuming) adds the
-optimizer state. One metadata entry, sorted keys: the same run gives the same bytes.
+optimizer state. Both are written by :func:`save_checkpoint`; a resumed run reads the second back
+(:func:`load_train_state`). One metadata entry, sorted keys: the same run gives the same bytes.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import json
 import re
 from pathlib import Path
 
-from ntp_lite.config import NtpLiteError, atomic_write_bytes
+from ntp_lite.config import NtpLiteError, atomic_write_bytes, to_dict
 from ntp_lite.model import ModelConfig, NTPTransformer
 from ntp_lite.tokens import Normalizer
 
@@ -84,3 +85,50 @@ def load_checkpoint(path: str | Path, device="cpu") -> tuple[NTPTransformer, Nor
                               f"unexpected {unexpected[:3]})")
     model.to(device).eval()
     return model, Normalizer.from_stats(meta["stats"]), meta
+
+
+# --- a training run's checkpoint: written every few steps, read back on resume -----------------------------------
+def _optimizer_tensors(opt) -> tuple[dict, list]:
+    import torch
+
+    sd = opt.state_dict()
+    tensors = {f"optim.{i}.{k}": v for i, st in sd["state"].items() for k, v in st.items()
+               if isinstance(v, torch.Tensor)}
+    return tensors, sd["param_groups"]
+
+
+def _load_optimizer(opt, tensors: dict, groups: list) -> None:
+    state: dict = {}
+    for key, v in tensors.items():
+        if key.startswith("optim."):
+            _, i, k = key.split(".", 2)
+            state.setdefault(int(i), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": groups})
+
+
+def save_checkpoint(workdir: Path, model: NTPTransformer, opt, normalizer: Normalizer, cfg, step: int,
+                    run_hash: str, extra: dict | None = None) -> Path:
+    """``model.safetensors`` (deployable) and ``train_state.safetensors`` (weights + AdamW state, for resuming) of
+    a run of ``cfg`` (a :class:`ntp_lite.train.TrainConfig`) at ``step``."""
+    meta = {"format": FORMAT, "model_config": to_dict(cfg.model), "train_config": to_dict(cfg),
+            "stats": json.loads(normalizer.to_json()), "step": step, "config_hash": run_hash, **(extra or {})}
+    weights = dict(model.state_dict())
+    otensors, groups = _optimizer_tensors(opt)
+    write_safetensors(workdir / "train_state.safetensors", {**{f"model.{k}": v for k, v in weights.items()},
+                                                            **otensors}, {**meta, "param_groups": groups})
+    return write_safetensors(workdir / "model.safetensors", weights, meta)
+
+
+def load_train_state(workdir: Path, model, opt, run_hash: str) -> int:
+    """Load a run's last ``train_state.safetensors`` into ``model`` and ``opt`` -> the step it was written at (0:
+    none yet); a state of another config or data is an error naming the file and field."""
+    state_path = Path(workdir) / "train_state.safetensors"
+    if not state_path.is_file():
+        return 0
+    tensors, meta = read_safetensors(state_path)
+    if meta.get("config_hash") != run_hash:
+        raise CheckpointError(f"{state_path}: field 'config_hash' is {meta.get('config_hash')!r}, this run is "
+                              f"{run_hash!r}: the checkpoint belongs to another config or data")
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    _load_optimizer(opt, tensors, meta["param_groups"])
+    return int(meta["step"])

@@ -33,8 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ntp_lite.checkpoint import FORMAT as CHECKPOINT_FORMAT
-from ntp_lite.checkpoint import kept_checkpoint, read_safetensors, write_safetensors
+from ntp_lite.checkpoint import kept_checkpoint, load_train_state, save_checkpoint
 from ntp_lite.config import (
     ConfigError,
     NtpLiteError,
@@ -48,7 +47,6 @@ from ntp_lite.config import (
     param,
     parse_set,
     stage_dir,
-    to_dict,
     write_config_json,
 )
 from ntp_lite.inverse_dynamics import INPUTS_ONLY, InverseDynamics, action_targets
@@ -285,35 +283,6 @@ def data_id(datasets) -> list:
              "frames": ds.num_frames} for ds in datasets]
 
 
-# --- checkpoints ----------------------------------------------------------------------------------------------
-def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict, list]:
-    sd = opt.state_dict()
-    tensors = {f"optim.{i}.{k}": v for i, st in sd["state"].items() for k, v in st.items()
-               if isinstance(v, torch.Tensor)}
-    return tensors, sd["param_groups"]
-
-
-def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict, groups: list) -> None:
-    state: dict = {}
-    for key, v in tensors.items():
-        if key.startswith("optim."):
-            _, i, k = key.split(".", 2)
-            state.setdefault(int(i), {})[k] = v
-    opt.load_state_dict({"state": state, "param_groups": groups})
-
-
-def save_checkpoint(workdir: Path, model: NTPTransformer, opt, normalizer: Normalizer, cfg: TrainConfig,
-                    step: int, run_hash: str, extra: dict | None = None) -> Path:
-    """``model.safetensors`` (deployable) and ``train_state.safetensors`` (weights + AdamW state, for resuming)."""
-    meta = {"format": CHECKPOINT_FORMAT, "model_config": to_dict(cfg.model), "train_config": to_dict(cfg),
-            "stats": json.loads(normalizer.to_json()), "step": step, "config_hash": run_hash, **(extra or {})}
-    weights = {k: v for k, v in model.state_dict().items()}
-    otensors, groups = _optimizer_tensors(opt)
-    write_safetensors(workdir / "train_state.safetensors", {**{f"model.{k}": v for k, v in weights.items()},
-                                                            **otensors}, {**meta, "param_groups": groups})
-    return write_safetensors(workdir / "model.safetensors", weights, meta)
-
-
 # --- evaluation -----------------------------------------------------------------------------------------------
 @torch.no_grad()
 def validation_error(model: NTPTransformer, windows: EpisodeWindows, idx: np.ndarray, device, batch_size: int = 512
@@ -522,20 +491,6 @@ class Process:
     world: int = 1
 
 
-def _resume(workdir: Path, model, opt, run_hash: str) -> int:
-    """Load the run's last checkpoint into ``model`` and ``opt`` -> the step it was written at (0: none)."""
-    state_path = workdir / "train_state.safetensors"
-    if not state_path.is_file():
-        return 0
-    tensors, meta = read_safetensors(state_path)
-    if meta.get("config_hash") != run_hash:
-        raise TrainError(f"{state_path}: field 'config_hash' is {meta.get('config_hash')!r}, this run is "
-                         f"{run_hash!r}: the checkpoint belongs to another config or data")
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    _load_optimizer(opt, tensors, meta["param_groups"])
-    return int(meta["step"])
-
-
 def step_batch(cfg: TrainConfig, data: RunData, step: int, proc: Process) -> Batch:
     """This process's slice of step ``step``'s batch: windows drawn by a generator seeded by (seed, step), so a
     resumed run or one split over torchrun processes sees the same batches; the previous-action inputs carry
@@ -564,7 +519,7 @@ def _train_loop(cfg: TrainConfig, workdir: Path, data: RunData, proc: Process, r
     torch.manual_seed(cfg.seed)
     model = NTPTransformer(cfg.model).to(proc.device)
     opt = make_optimizer(model, cfg)
-    start = _resume(workdir, model, opt, run_hash) if resume else 0
+    start = load_train_state(workdir, model, opt, run_hash) if resume else 0
     log_path, lead = workdir / "log.csv", proc.rank == 0
     if lead:
         workdir.mkdir(parents=True, exist_ok=True)
@@ -739,5 +694,5 @@ def run(cfg: TrainConfig, out: str | Path, *, seed: int | None = None, jobs: int
 
 
 __all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "run", "train", "train_step", "make_optimizer",
-           "validation_error", "learning_rate", "split_episodes", "with_seed", "save_checkpoint", "load_model",
+           "validation_error", "learning_rate", "split_episodes", "with_seed", "load_model",
            "check_data_fits", "mask_token_summary"]

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 import torch
 
+from ntp_lite.checkpoint import save_checkpoint
 from ntp_lite.config import config_hash
 from ntp_lite.model import ModelConfig, ModelError, NTPTransformer
 from ntp_lite.policy import CheckpointError, StudentPolicy
 from ntp_lite.tokens import Normalizer, toy_gait_episodes
-from ntp_lite.train import TrainConfig, save_checkpoint
+from ntp_lite.train import TrainConfig
 
 LAYOUTS = [("concat", "aligned"), ("separate", "aligned"), ("separate", "nonaligned")]
 

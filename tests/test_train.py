@@ -16,6 +16,7 @@ import torch
 from safetensors.torch import load_file
 
 from ntp_lite import cli
+from ntp_lite.checkpoint import CheckpointError, load_train_state, save_checkpoint
 from ntp_lite.config import ConfigError
 from ntp_lite.dataset import open_dataset, write_dataset
 from ntp_lite.model import ModelConfig, NTPTransformer, masked_mse
@@ -29,7 +30,6 @@ from ntp_lite.train import (
     check_data_fits,
     learning_rate,
     run,
-    save_checkpoint,
     split_episodes,
     stage_bounds,
     step_batch,
@@ -263,6 +263,30 @@ def test_mismatched_dimensions_and_unknown_variants_are_clear_errors(tmp_path, d
         cli.main(["train", "--data", str(data), "--size", "huge", "--out", str(tmp_path)])
     with pytest.raises(ConfigError, match="device"):
         TrainConfig(device="tpu")
+
+
+def test_a_train_state_reloads_into_its_own_run_and_no_other(tmp_path):
+    """``load_train_state`` restores the weights and the AdamW moments ``save_checkpoint`` wrote, and refuses a
+    state of another run, naming the file and the field."""
+    cfg = TrainConfig.tiny()
+    torch.manual_seed(0)
+    model = NTPTransformer(cfg.model)
+    opt = torch.optim.AdamW(model.parameters())
+    sum(p.sum() for p in model.parameters()).backward()
+    opt.step()
+    norm = Normalizer.from_stats({"observation.state": {"mean": [0.0] * 49, "std": [1.0] * 49},
+                                  "action": {"mean": [0.0] * 20, "std": [1.0] * 20}})
+    save_checkpoint(tmp_path, model, opt, norm, cfg, 5, "run-a")
+    fresh = NTPTransformer(cfg.model)
+    fresh_opt = torch.optim.AdamW(fresh.parameters())
+    assert load_train_state(tmp_path / "none", fresh, fresh_opt, "run-a") == 0  # nothing to resume
+    assert load_train_state(tmp_path, fresh, fresh_opt, "run-a") == 5
+    for a, b in zip(model.parameters(), fresh.parameters(), strict=True):
+        assert torch.equal(a, b)
+    saved, loaded = opt.state_dict()["state"], fresh_opt.state_dict()["state"]
+    assert saved.keys() == loaded.keys() and all(torch.equal(saved[i]["exp_avg"], loaded[i]["exp_avg"]) for i in saved)
+    with pytest.raises(CheckpointError, match=r"train_state.safetensors: field 'config_hash' is 'run-a'"):
+        load_train_state(tmp_path, fresh, fresh_opt, "run-b")
 
 
 def test_cli_prints_the_metrics_json_last(tmp_path, data, capsys):
