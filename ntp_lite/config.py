@@ -262,6 +262,17 @@ def cli_config(cfg: C, args, flags: dict[str, str]) -> C:
     return override(cfg, parse_set(getattr(args, "set", None)), where="--set ")
 
 
+def parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, ...]:
+    """``n`` finite numbers from a flag's text (``"0.5,0,0.2"``), or a ConfigError naming the flag."""
+    try:
+        vals = tuple(float(v) for v in text.split(sep))
+    except ValueError:
+        vals = ()
+    if len(vals) != n or not np.all(np.isfinite(vals)):
+        raise ConfigError(f"{flag}: expected {n} finite numbers separated by {sep!r}, got {text!r}")
+    return vals
+
+
 def parse_set(items: list[str] | None, flag: str = "--set") -> dict[str, Any]:
     """``PATH=VALUE`` items (the ``--set`` flag of every stage) as :func:`override` changes; VALUE is JSON
     (``0.3``, ``[0, 0.01]``, ``true``, ``"concat"``) or else a plain string."""

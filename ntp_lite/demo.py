@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError
+from ntp_lite.config import ConfigError, parse_floats
 
 DEFAULT_COMMAND = (0.5, 0.0, 0.2)
 
@@ -69,7 +69,6 @@ def add_cli_arguments(parser) -> None:
 
 
 def run_cli(args) -> dict:
-    from ntp_lite.evaluate import parse_floats
 
     command = parse_floats("--command", args.command, 3)
     video = args.video or Path(args.out) / "demo" / "walk.gif"

@@ -32,6 +32,7 @@ from ntp_lite.config import (
     for_preset,
     override,
     param,
+    parse_floats,
     parse_set,
     stage_dir,
     to_dict,
@@ -444,16 +445,6 @@ def run(cfg: RolloutConfig, out: str | Path, *, seed: int = 0, jobs: int = 1,
 
 
 # ---------------------------------------------------------------------------------------------------------------
-def _parse_command(text: str) -> tuple[float, float, float]:
-    try:
-        vals = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        vals = ()
-    if len(vals) != 3:
-        raise ConfigError(f"--command: expected vx,vy,yaw_rate (three numbers), got {text!r}")
-    return vals
-
-
 def _parse_shard(text: str) -> tuple[int, int]:
     try:
         i, n = (int(v) for v in text.split("/"))
@@ -492,7 +483,7 @@ def config_from_args(args) -> RolloutConfig:
     named = {path: getattr(args, dest) for dest, path in CONFIG_FLAGS.items() if getattr(args, dest) is not None}
     over = {}
     if args.command is not None:
-        over["fixed_command"] = _parse_command(args.command)
+        over["fixed_command"] = parse_floats("--command", args.command, 3)
     if args.action_noise is not None:
         if not (np.isfinite(args.action_noise) and args.action_noise >= 0):
             raise ConfigError(f"--action-noise: {args.action_noise!r}; expected a finite σ >= 0 [rad]")

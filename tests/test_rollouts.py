@@ -280,7 +280,7 @@ def test_unknown_source_is_a_clear_error(tmp_path):
 @pytest.mark.parametrize("flag, text, match", [
     ("--command", "0.5,0", "--command"), ("--command", "a,b,c", "--command"),
     ("--command", "1,2,3,4", "--command"),
-    ("--command", "nan,0,0", "fixed_command"),
+    ("--command", "nan,0,0", "--command"),
     ("--shard", "1", "--shard"), ("--shard", "a/b", "--shard"), ("--shard", "2/2", "shard"),
 ])
 def test_bad_command_and_shard_text_are_clear_errors(tmp_path, flag, text, match):

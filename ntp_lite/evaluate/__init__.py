@@ -39,6 +39,7 @@ from ntp_lite.config import (
     cli_config,
     config_hash,
     for_preset,
+    parse_floats,
     stage_dir,
     to_dict,
 )
@@ -87,17 +88,6 @@ from ntp_lite.evaluate.scenarios import (  # noqa: F401
     yaw_cases,
 )
 from ntp_lite.sim import MIN_POLICY_BATCH  # noqa: F401
-
-
-def parse_floats(flag: str, text: str, n: int, sep: str = ",") -> tuple[float, ...]:
-    """``n`` finite numbers from a flag's text (``"0.5,0,0.2"``), or a ConfigError naming the flag."""
-    try:
-        vals = tuple(float(v) for v in text.split(sep))
-    except ValueError:
-        vals = ()
-    if len(vals) != n or not np.all(np.isfinite(vals)):
-        raise ConfigError(f"{flag}: expected {n} finite numbers separated by {sep!r}, got {text!r}")
-    return vals
 
 
 def add_cli_arguments(parser) -> None:
