@@ -15,7 +15,7 @@ import json
 import os
 import sys
 
-from ntp_lite.config import NtpLiteError
+from ntp_lite.config import NtpLiteError, add_common_flags
 
 # stage name -> (module, one-line help). Order is the pipeline order.
 STAGES: dict[str, tuple[str, str]] = {
@@ -47,12 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="stage", required=True, metavar="STAGE")
     for name, (_, help_text) in STAGES.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        p.add_argument("--preset", choices=("tiny", "default", "paper"), default=None,
-                       help="config preset (default: tiny when NTP_LITE_TINY=1, else default)")
-        p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-        p.add_argument("--out", default="runs", help="output folder for artifacts (default runs/)")
-        if name in PARALLEL:
-            p.add_argument("--jobs", type=int, default=1, help="parallel worker processes (default 1)")
+        add_common_flags(p, preset=True, seed=0, out="runs", out_help="output folder for artifacts (default runs/)",
+                         jobs=1 if name in PARALLEL else None)
         load_stage(name).add_cli_arguments(p)
     return parser
 

@@ -246,6 +246,34 @@ def override(cfg: C, changes: dict[str, Any] | None, *, where: str = "", _path: 
         raise ConfigError(f"{where}{e}") from None
 
 
+def _at_least_one(text: str) -> int:
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return n
+
+
+def add_common_flags(parser, *, preset: bool = False, seed: int | None = None, out: str | None = None,
+                     out_help: str | None = None, jobs: int | None = None) -> None:
+    """The flags every command of the kit spells alike (each only when asked for; the value is its default):
+    ``--preset``, ``--seed``, ``--out`` and ``--jobs`` (worker processes, at least 1)."""
+    if preset:
+        parser.add_argument("--preset", choices=PRESETS, default=None,
+                            help="config preset (default: tiny when NTP_LITE_TINY=1, else default)")
+    if seed is not None:
+        parser.add_argument("--seed", type=int, default=seed, help=f"random seed (default {seed})")
+    if out is not None:
+        parser.add_argument("--out", default=out, help=out_help or f"output folder (default {out}/)")
+    if jobs is not None:
+        parser.add_argument("--jobs", type=_at_least_one, default=jobs,
+                            help=f"parallel worker processes (default {jobs})")
+
+
 def add_set_flag(parser) -> None:
     """``--set PATH=VALUE`` (repeatable): any field of the stage's config, in the dialect of :func:`override`."""
     parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",

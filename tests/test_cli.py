@@ -259,3 +259,16 @@ def test_a_bad_action_free_dataset_beside_good_data_is_one_line_naming_file_and_
     assert len(err) == 1 and str(bad / rel) in err[0] and repr(field) in err[0], err
     assert not out.exists()
     assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before  # nothing written or changed
+
+
+@pytest.mark.parametrize("module", ["ntp_lite.cli", "ntp_lite.benchmarks.rollout", "ntp_lite.benchmarks.teacher_basin"])
+def test_jobs_below_one_is_refused_by_every_command_that_takes_it(module, capsys, monkeypatch):
+    """Every command spells ``--jobs`` alike (``config.add_common_flags``): 0 workers is a usage error, exit 2,
+    naming the flag, before anything runs."""
+    import importlib
+
+    mod = importlib.import_module(module)
+    monkeypatch.setattr(sys, "argv", ["prog", "--jobs", "0"])
+    with pytest.raises(SystemExit) as e:
+        mod.main(["evaluate", "--policy", "teacher", "--jobs", "0"]) if module == "ntp_lite.cli" else mod.main()
+    assert e.value.code == 2 and "--jobs" in capsys.readouterr().err

@@ -30,7 +30,7 @@ import time
 import numpy as np
 import torch
 
-from ntp_lite.config import for_preset
+from ntp_lite.config import add_common_flags, for_preset
 from ntp_lite.model import ModelConfig, NTPTransformer
 from ntp_lite.policy import StudentPolicy
 from ntp_lite.tokens import Normalizer, toy_gait_episodes
@@ -91,7 +91,7 @@ def run(preset: str | None = None, steps: int = 400, batches=(1, 35), threads: i
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default=None, choices=("tiny", "default", "paper"))
+    add_common_flags(p, preset=True)
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--batch", type=int, nargs="+", default=[1, 35])
     p.add_argument("--threads", type=int, default=1)

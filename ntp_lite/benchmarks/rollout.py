@@ -27,6 +27,7 @@ import time
 import mujoco
 import numpy as np
 
+from ntp_lite.config import add_common_flags
 from ntp_lite.dataset import open_dataset
 from ntp_lite.robot import Indices, build_model
 from ntp_lite.rollouts import RolloutConfig, rollout, run_episode
@@ -121,8 +122,7 @@ def format_table(r: dict) -> str:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=8, help="teacher episodes of 10 s (default 8)")
-    p.add_argument("--jobs", type=int, default=2, help="joblib workers (default 2)")
-    p.add_argument("--seed", type=int, default=0)
+    add_common_flags(p, seed=0, jobs=2)
     a = p.parse_args(argv)
     r = run(a.episodes, a.jobs, a.seed)
     print(format_table(r))

@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ntp_lite.config import ConfigError, override
+from ntp_lite.config import ConfigError, add_common_flags, override
 from ntp_lite.dagger import DaggerConfig
 from ntp_lite.evaluate import CommandFeedback, EvalConfig
 from ntp_lite.evaluate.metrics import SUMMARY_KEYS
@@ -165,7 +165,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--spec", default="{}", help="JSON spec of the row (see the module docstring)")
     p.add_argument("--out", help="the row's folder (data; checkpoints and evaluations per training config)")
-    p.add_argument("--jobs", type=int, default=2)
+    add_common_flags(p, jobs=2)
     p.add_argument("--table", metavar="ROWS_JSONL", help="print the reliability table of the rows in this file "
                    "(one JSON row per line, as this script prints them; teacher tracking from --teacher-tracking)")
     p.add_argument("--teacher-tracking", type=float, default=None, metavar="M",

@@ -26,7 +26,7 @@ from multiprocessing import Pool
 
 import numpy as np
 
-from ntp_lite.config import override, parse_set
+from ntp_lite.config import add_common_flags, override, parse_set
 from ntp_lite.evaluate import EvalConfig, TeacherPolicy, evaluate
 from ntp_lite.rollouts import RolloutConfig, run_episode
 from ntp_lite.sim import DigitEnv
@@ -71,8 +71,7 @@ def main() -> None:
                    help="instead: the teacher's tracking error on the protocol with N episodes")
     p.add_argument("--episodes", type=int, default=60)
     p.add_argument("--warmup", type=float, default=1.0, help="zero-command warm-up [s]; 0 = walk from t = 0")
-    p.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
-    p.add_argument("--jobs", type=int, default=2)
+    add_common_flags(p, seed=0, jobs=2)  # episode i uses seed + i
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="TeacherConfig override, e.g. swing_feedback=0 (repeatable)")
     a = p.parse_args()

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from ntp_lite.config import for_preset
+from ntp_lite.config import add_common_flags, for_preset
 from ntp_lite.model import ModelConfig, NTPTransformer, flops_per_token
 from ntp_lite.tokens import EpisodeWindows, Normalizer, toy_gait_episodes
 from ntp_lite.train import TrainConfig, make_optimizer, train_step
@@ -114,7 +114,7 @@ def run(preset: str | None = None, batch: int = 64, steps: int = 30, rounds: int
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default=None, choices=("tiny", "default", "paper"))
+    add_common_flags(p, preset=True)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--rounds", type=int, default=3)
