@@ -204,8 +204,10 @@ class EpisodeResult:
     fall_time: float | None
 
 
-def _draw_episode(cfg: RolloutConfig, seed: int) -> dict:
-    """Every random draw of one episode, from its seed alone."""
+def draw_episode(cfg: RolloutConfig, seed: int) -> dict:
+    """Every random draw of one episode (its command schedule, noise, start offset, push, teacher and floor
+    randomisation), from its seed alone: the episode a seed makes is fixed before it is simulated, so a shard or a
+    rerun draws the same."""
     rng = np.random.default_rng([seed, SOURCES.index(cfg.source)])  # sources never share draws
     dur = cfg.env.episode_seconds
     noise_rng = np.random.default_rng([seed, SOURCES.index(cfg.source), 1])  # its own stream: clean draws unchanged
@@ -282,7 +284,7 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     ``student``: a :class:`ntp_lite.policy.StudentPolicy` that drives the robot instead (DAgger, ``ntp_lite.dagger``):
     the teacher then only labels the states the student visits, and its targets are still the recorded actions.
     """
-    draws = _draw_episode(cfg, seed)
+    draws = draw_episode(cfg, seed)
     model = env.model
     floor = env.idx.floor_geom
     nominal = RobotConfig.default()

@@ -104,9 +104,10 @@ def test_private_imports_are_seen():
 
 
 def test_no_module_imports_another_modules_private_name():
-    """A name another module needs is that module's API: no underscore names cross a module boundary."""
-    leaks = [f"{p.relative_to(PKG.parent)}: {n}" for p in sorted(PKG.rglob("*.py"))
-             for n in private_imports(p.read_text())]
+    """A name another module needs is that module's API: no underscore names cross a module boundary (the tests
+    included: what a test needs, a user may too)."""
+    files = [*sorted(PKG.rglob("*.py")), *sorted((PKG.parent / "tests").glob("*.py"))]
+    leaks = [f"{p.relative_to(PKG.parent)}: {n}" for p in files for n in private_imports(p.read_text())]
     assert not leaks, leaks
 
 

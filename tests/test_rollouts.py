@@ -22,7 +22,7 @@ from ntp_lite.rollouts import (
     EpisodeMaker,
     EpisodeResult,
     RolloutConfig,
-    _draw_episode,
+    draw_episode,
     ou_noise,
     rollout,
     run_episode,
@@ -439,13 +439,13 @@ def test_noisy_episode_executes_noise_but_records_the_clean_target(env, monkeypa
 
 def test_noise_and_warmup_are_drawn_per_episode_from_the_mix():
     cfg = _tiny("teacher", action_noise_levels=(0.0, 0.03), warmup_levels=(0.0, 0.5))
-    draws = [_draw_episode(cfg, s) for s in range(40)]
+    draws = [draw_episode(cfg, s) for s in range(40)]
     sig = {d.get("action_noise", {}).get("sigma", 0.0) for d in draws}
     warm = {d["schedule"][1][0] for d in draws}
     assert sig == {0.0, 0.03} and warm == {0.0, 0.5}
     # the clean draws (commands, pushes) do not depend on the noise mix
     plain = _tiny("teacher")
-    assert [d["schedule"][1][1:] for d in draws] == [_draw_episode(plain, s)["schedule"][1][1:] for s in range(40)]
+    assert [d["schedule"][1][1:] for d in draws] == [draw_episode(plain, s)["schedule"][1][1:] for s in range(40)]
 
 
 def test_noisy_rollout_same_seed_same_bytes(tmp_path):
@@ -494,7 +494,7 @@ def test_bad_noise_config_names_the_field(field, value, named):
 # perturbed starts
 def test_perturbed_start_sets_the_pose_and_is_recorded(env):
     cfg = _tiny("teacher", perturbed_start_fraction=1.0, start_perturbation=0.03)
-    draws = _draw_episode(cfg, 4)
+    draws = draw_episode(cfg, 4)
     off = np.asarray(draws["joint_offset"])
     assert off.shape == (ACTION_DIM,) and 0.005 < off.std() < 0.08
     obs, _ = env.reset(options={"joint_offset": off})
@@ -504,8 +504,8 @@ def test_perturbed_start_sets_the_pose_and_is_recorded(env):
     res, _ = run_episode(env, cfg, 4)
     assert res.episode.meta["joint_offset"] == draws["joint_offset"]
     # the other draws do not depend on the perturbation
-    assert _draw_episode(_tiny("teacher"), 4)["schedule"] == draws["schedule"]
-    assert "joint_offset" not in _draw_episode(_tiny("teacher"), 4)
+    assert draw_episode(_tiny("teacher"), 4)["schedule"] == draws["schedule"]
+    assert "joint_offset" not in draw_episode(_tiny("teacher"), 4)
 
 
 def test_bad_joint_offset_is_a_clear_error(env):
