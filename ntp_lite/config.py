@@ -258,15 +258,15 @@ def _at_least_one(text: str) -> int:
     return n
 
 
-def add_common_flags(parser, *, preset: bool = False, seed: int | None = None, out: str | None = None,
-                     out_help: str | None = None, jobs: int | None = None) -> None:
+def add_common_flags(parser, *, preset: bool = False, seed: int | None = None, seed_help: str | None = None,
+                     out: str | None = None, out_help: str | None = None, jobs: int | None = None) -> None:
     """The flags every command of the kit spells alike (each only when asked for; the value is its default):
     ``--preset``, ``--seed``, ``--out`` and ``--jobs`` (worker processes, at least 1)."""
     if preset:
         parser.add_argument("--preset", choices=PRESETS, default=None,
                             help="config preset (default: tiny when NTP_LITE_TINY=1, else default)")
     if seed is not None:
-        parser.add_argument("--seed", type=int, default=seed, help=f"random seed (default {seed})")
+        parser.add_argument("--seed", type=int, default=seed, help=seed_help or f"random seed (default {seed})")
     if out is not None:
         parser.add_argument("--out", default=out, help=out_help or f"output folder (default {out}/)")
     if jobs is not None:

@@ -69,7 +69,6 @@ def add_cli_arguments(parser) -> None:
 
 
 def run_cli(args) -> dict:
-
     command = parse_floats("--command", args.command, 3)
     video = args.video or Path(args.out) / "demo" / "walk.gif"
     return demo(video, command, seconds=args.seconds, fps=args.fps, policy=args.policy)

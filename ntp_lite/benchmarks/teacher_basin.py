@@ -71,7 +71,7 @@ def main() -> None:
                    help="instead: the teacher's tracking error on the protocol with N episodes")
     p.add_argument("--episodes", type=int, default=60)
     p.add_argument("--warmup", type=float, default=1.0, help="zero-command warm-up [s]; 0 = walk from t = 0")
-    add_common_flags(p, seed=0, jobs=2)  # episode i uses seed + i
+    add_common_flags(p, seed=0, seed_help="episode i uses seed + i", jobs=2)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="TeacherConfig override, e.g. swing_feedback=0 (repeatable)")
     a = p.parse_args()

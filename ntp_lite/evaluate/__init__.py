@@ -54,6 +54,7 @@ from ntp_lite.evaluate.metrics import (  # noqa: F401
     speed_response,
 )
 from ntp_lite.evaluate.policies import (  # noqa: F401
+    FEEDBACK_RULE,
     CommandFeedback,
     FeedbackPolicy,
     Policy,
@@ -165,7 +166,7 @@ def policy_factory(policy: str | Path, symmetric: bool = False, feedback: Comman
     if symmetric:
         name, digest = name + "-symmetric", digest + ":symmetric"
     if feedback is not None:
-        name, digest = name + "-feedback", digest + ":feedback:" + config_hash(feedback)
+        name, digest = name + "-feedback", f"{digest}:feedback:{config_hash(feedback)}:rule{FEEDBACK_RULE}"
     return StudentFactory(ckpt, symmetric, feedback), name, digest
 
 

@@ -104,6 +104,11 @@ class CommandFeedback(Validated):
     envelope: CommandRange = dataclasses.field(default_factory=CommandRange)  # lo, hi and the yaw cap at speed
 
 
+#: the revision of :class:`FeedbackPolicy`'s rule, part of every cached evaluation's key inside the loop, so that an
+#: evaluation made under an earlier rule is not reused (2: the steer follows the direction of travel, b4e7ba5)
+FEEDBACK_RULE = 2
+
+
 def ramp(t: np.ndarray, start: float, length: float) -> np.ndarray:
     """0 before ``start``, then rising linearly to 1 over ``length`` seconds (a step at ``start`` if 0)."""
     return np.clip((t - start) / length, 0, 1) if length > 0 else (t >= start).astype(float)
