@@ -16,6 +16,7 @@ the JSON specs', and they would parse what :class:`Validated` already checks (ea
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -247,8 +248,6 @@ def override(cfg: C, changes: dict[str, Any] | None, *, where: str = "", _path: 
 
 
 def _at_least_one(text: str) -> int:
-    import argparse
-
     try:
         n = int(text)
     except ValueError:

@@ -393,7 +393,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'
     finetune_eps = complete_eps + ([e for e, c in zip(train_eps, is_complete, strict=True) if not c]
                                    if cfg.finetune_observation_share else [])
-    if cfg.finetune_observation_share and sum(len(e.obs) > 1 for e in finetune_eps[len(complete_eps):]) == 0:
+    if cfg.finetune_observation_share and not any(len(e.obs) > 1 for e in finetune_eps[len(complete_eps):]):
         raise TrainError(f"{[str(d.root) for d in datasets]}: TrainConfig.finetune_observation_share is "
                          f"{cfg.finetune_observation_share!r} but no training episode is observation-only "
                          f"(with a window)")
