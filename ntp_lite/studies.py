@@ -256,11 +256,19 @@ def correlation(results: list[dict], *, bootstrap: int = 2000, seed: int = 0) ->
     return {"pearson_r": r_of(pairs), "pearson_r_ci95": ci, "models": len(pairs)}
 
 
-def plan(study: str, seeds: tuple[int, ...] | None = None) -> list[Row]:
+def plan(study: str, seeds: tuple[int, ...] | None = None, names: tuple[str, ...] | None = None) -> list[Row]:
     """The rows of ``study``, each at every training seed of ``seeds`` (None: at its own ``Row.seed``), rows that
-    resolve to the same config once (``seeds`` of the ``seeds`` study, e.g., are its rows already)."""
+    resolve to the same config once (``seeds`` of the ``seeds`` study, e.g., are its rows already). ``names``: only
+    the rows of those names (``--row``), in the study's order; a name the study does not have is an error."""
+    chosen = rows(study)
+    if names is not None:
+        unknown = [n for n in names if n not in {r.name for r in chosen}]
+        if unknown or not names:
+            raise ConfigError(f"--row: {unknown[0] if unknown else ''!r} is not a row of study {study!r}; its rows: "
+                              + ", ".join(repr(r.name) for r in chosen))
+        chosen = [r for r in chosen if r.name in names]
     out, seen = [], set()
-    for row in rows(study):
+    for row in chosen:
         for s in (row.seed,) if seeds is None else seeds:
             r = dataclasses.replace(row, seed=int(s))
             key = (r.name, _config_key(r))
@@ -375,26 +383,31 @@ def _map(fn, calls: list[tuple], executor: str, folder: Path, partition: str | N
 
 
 def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0, jobs: int = 1,
-        limit: int | None = None, seeds: tuple[int, ...] | None = None, executor: str = "local",
-        partition: str | None = None, use_shipped: bool = True, timeout_min: int = 240) -> dict:
+        limit: int | None = None, seeds: tuple[int, ...] | None = None, names: tuple[str, ...] | None = None,
+        executor: str = "local", partition: str | None = None, use_shipped: bool = True,
+        timeout_min: int = 240) -> dict:
     """Run ``study`` (or ``all``) under ``out``; writes ``out/studies/<study>.json`` and returns its rows.
 
-    ``seeds``: the training seeds every row runs at (None: each row's own). ``limit``: only the first ``limit``
-    (row, seed) runs (a deliberate stop, to resume later). ``use_shipped``: a run whose config hash is among the
-    shipped rows is taken from there, not rerun. ``executor``: ``local`` runs the rows here one after another (each
-    stage with ``jobs`` workers); ``submitit-local`` and ``slurm`` submit them as jobs (``partition``: the Slurm
-    partition), the datasets first, so that no two jobs build the same one; the numbers are the same either way."""
+    ``seeds``: the training seeds every row runs at (None: each row's own). ``names``: only those rows (not with
+    ``all``; the file then holds only them, ``complete`` saying whether they are the whole study). ``limit``: only
+    the first ``limit`` (row, seed) runs (a deliberate stop, to resume later). ``use_shipped``: a run whose config
+    hash is among the shipped rows is taken from there, not rerun. ``executor``: ``local`` runs the rows here one
+    after another (each stage with ``jobs`` workers); ``submitit-local`` and ``slurm`` submit them as jobs
+    (``partition``: the Slurm partition), the datasets first, so that no two jobs build the same one; the numbers are
+    the same either way."""
     preset = preset_name(preset)
     out = Path(out)
     if executor not in EXECUTORS:
         raise ConfigError(f"--executor: {executor!r}; expected one of {EXECUTORS}")
     if executor == "slurm" and not partition:
         raise ConfigError("--partition: the Slurm partition is needed with --executor slurm")
+    if study == "all" and names is not None:
+        raise ConfigError("--row: names a row of one study; run a study by name with it, not 'all'")
     if study == "all":
         return {s: run(s, out, preset=preset, seed=seed, jobs=jobs, seeds=seeds, executor=executor,
                        partition=partition, use_shipped=use_shipped, timeout_min=timeout_min) for s in STUDIES}
     t0 = time.perf_counter()
-    todo = plan(study, seeds)[:limit]
+    todo = plan(study, seeds, names)[:limit]
     hashes = [row_hash(r, preset, seed) for r in todo]
     shipped = {r["config_hash"]: r for r in shipped_rows()} if use_shipped else {}
     runs = {h: r for h, r in zip(hashes, todo, strict=True) if h not in shipped}  # one run per distinct config
@@ -463,6 +476,8 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("name", choices=(*STUDIES, "all"), help="which study")
     parser.add_argument("--seeds", default=None, metavar="S,S,…",
                         help="training seeds every row runs at, e.g. 0,1,2 (default: each row's own)")
+    parser.add_argument("--row", action="append", default=None, metavar="NAME", dest="rows",
+                        help="run only this row of the study (repeat for more; default: every row)")
     parser.add_argument("--executor", default="local", help=f"one of {', '.join(EXECUTORS)} (default local: here)")
     parser.add_argument("--partition", default=None, help="the Slurm partition (with --executor slurm)")
     parser.add_argument("--ship", action="store_true",
@@ -485,7 +500,8 @@ def parse_seeds(text: str | None) -> tuple[int, ...] | None:
 
 def run_cli(args) -> dict:
     res = run(args.name, args.out, preset=args.preset, seed=args.seed, jobs=args.jobs, seeds=parse_seeds(args.seeds),
-              executor=args.executor, partition=args.partition, use_shipped=not args.rerun)
+              names=None if args.rows is None else tuple(args.rows), executor=args.executor,
+              partition=args.partition, use_shipped=not args.rerun)
     studies = res if args.name == "all" else {args.name: res}
     if args.ship:
         for s in studies.values():

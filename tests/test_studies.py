@@ -128,11 +128,23 @@ def test_every_shipped_study_row_is_one_the_code_still_produces():
 
 def test_study_cli_rejects_bad_seeds_and_executors(tmp_path, capsys):
     for argv, flag in ((["--seeds", "0,x"], "--seeds"), (["--seeds", "-1"], "--seeds"),
-                       (["--executor", "ray"], "--executor"), (["--executor", "slurm"], "--partition")):
+                       (["--executor", "ray"], "--executor"), (["--executor", "slurm"], "--partition"),
+                       (["--row", "baseline, seed 7"], "--row")):
         assert cli.console(["study", "seeds", "--preset", "tiny", "--out", str(tmp_path), *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and flag in err[0], err
     assert not any(tmp_path.iterdir())
+    assert cli.console(["study", "all", "--row", "baseline", "--preset", "tiny", "--out", str(tmp_path)]) == 2
+    assert "--row" in capsys.readouterr().err and not any(tmp_path.iterdir())
+
+
+def test_a_study_runs_only_the_rows_named(tmp_path, monkeypatch):
+    monkeypatch.setenv("NTP_LITE_TINY", "1")
+    part = studies.run("seeds", tmp_path, names=("baseline, seed 2", "baseline, seed 0"))
+    assert [r["row"] for r in part["rows"]] == ["baseline, seed 0", "baseline, seed 2"]  # the study's order
+    assert not part["complete"] and all(r["trained"] for r in part["rows"])
+    full = studies.run("seeds", tmp_path)
+    assert full["complete"] and [r["trained"] for r in full["rows"]] == [False, True, False]
 
 
 def test_the_table_leaves_a_withdrawn_measurement_out_of_a_rows_mean():
