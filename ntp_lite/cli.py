@@ -17,8 +17,9 @@ import sys
 
 from ntp_lite.config import NtpLiteError, add_common_flags
 
-# stage name -> (module, one-line help). Order is the pipeline order.
-STAGES: dict[str, tuple[str, str]] = {
+# subcommand -> (the module with its add_cli_arguments / run_cli, one-line help); the pipeline's stages
+# (config.STAGES) first, in pipeline order, then the commands built on them
+COMMANDS: dict[str, tuple[str, str]] = {
     "robot": ("ntp_lite.robot", "build the Digit-like MJCF and print its key numbers"),
     "rollout": ("ntp_lite.rollouts", "roll out the teacher or the model-based variant into a dataset"),
     "retarget": ("ntp_lite.retarget", "retarget human motion to the robot into an obs-only dataset"),
@@ -39,13 +40,13 @@ PARALLEL = ("rollout", "retarget", "train", "select", "evaluate", "study")
 
 
 def load_stage(name: str):
-    return importlib.import_module(STAGES[name][0])
+    return importlib.import_module(COMMANDS[name][0])
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m ntp_lite", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="stage", required=True, metavar="STAGE")
-    for name, (_, help_text) in STAGES.items():
+    for name, (_, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         add_common_flags(p, preset=True, seed=0, out="runs", out_help="output folder for artifacts (default runs/)",
                          jobs=1 if name in PARALLEL else None)

@@ -321,9 +321,23 @@ def config_hash(*cfgs: Any, length: int = 12) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:length]
 
 
-#: Each stage's folder under a run's ``out`` (``python -m ntp_lite STAGE --out DIR``)
-STAGE_FOLDERS = {"robot": "robot", "rollout": "datasets", "retarget": "retarget", "train": "train",
-                 "select": "select", "evaluate": "eval"}
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """A pipeline stage: the function that runs it, ``module.function(cfg, out, *, seed, jobs, **inputs)`` (what its
+    command line, ``python -m ntp_lite STAGE``, calls too), and the folder under a run's ``out`` its artifacts go
+    in (:func:`stage_dir`)."""
+
+    module: str
+    function: str
+    folder: str
+
+
+#: The pipeline's stages, in pipeline order: the one table :mod:`ntp_lite.pipeline` runs and :func:`stage_dir` names
+#: folders by. ``dagger`` is ``train --dagger-rounds N``, its runs in the training folder.
+STAGES = {"robot": Stage("ntp_lite.robot", "run", "robot"), "rollout": Stage("ntp_lite.rollouts", "run", "datasets"),
+          "retarget": Stage("ntp_lite.retarget.stage", "run", "retarget"),
+          "train": Stage("ntp_lite.train", "run", "train"), "dagger": Stage("ntp_lite.dagger", "run_stage", "train"),
+          "select": Stage("ntp_lite.selection", "run", "select"), "evaluate": Stage("ntp_lite.evaluate", "run", "eval")}
 
 
 def stage_dir(out: str | Path, stage: str, name: str, *key: Any) -> Path:
@@ -331,9 +345,9 @@ def stage_dir(out: str | Path, stage: str, name: str, *key: Any) -> Path:
     the hash over ``key`` — everything that determines the artifact's bytes (configs, seed, inputs), never the
     number of worker processes, so a run with other ``jobs`` resumes the same folder. The one place folders are
     named; every stage's ``run(cfg, out, *, seed, jobs)`` calls it."""
-    if stage not in STAGE_FOLDERS:
-        raise ConfigError(f"stage: unknown stage {stage!r}; expected one of {tuple(STAGE_FOLDERS)}")
-    return Path(out) / STAGE_FOLDERS[stage] / f"{name}-{config_hash(*key)}"
+    if stage not in STAGES:
+        raise ConfigError(f"stage: unknown stage {stage!r}; expected one of {tuple(STAGES)}")
+    return Path(out) / STAGES[stage].folder / f"{name}-{config_hash(*key)}"
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:

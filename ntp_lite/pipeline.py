@@ -18,14 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ntp_lite.config import ConfigError
-
-#: stage name -> (module, function): the stage's ``run(cfg, out, *, seed, jobs, **inputs)``, which its command line
-#: (``python -m ntp_lite STAGE``) also calls; ``dagger`` is ``train --dagger-rounds N``
-STAGES = {"robot": ("ntp_lite.robot", "run"), "rollout": ("ntp_lite.rollouts", "run"),
-          "retarget": ("ntp_lite.retarget.stage", "run"), "train": ("ntp_lite.train", "run"),
-          "dagger": ("ntp_lite.dagger", "run_stage"), "select": ("ntp_lite.selection", "run"),
-          "evaluate": ("ntp_lite.evaluate", "run")}
+from ntp_lite.config import STAGES, ConfigError
 
 
 @dataclass(frozen=True)
@@ -87,8 +80,8 @@ def run(steps: Sequence[Step], out: str | Path, *, seed: int = 0, jobs: int = 1,
     check(steps)
     results: dict[str, dict] = {}
     for st in steps:
-        module, name = STAGES[st.stage]
-        stage_run = getattr(importlib.import_module(module), name)  # stages load torch / MuJoCo: imported when run
+        stage = STAGES[st.stage]  # stages load torch / MuJoCo: imported when run
+        stage_run = getattr(importlib.import_module(stage.module), stage.function)
         inputs = {k: _resolve(v, results) for k, v in st.inputs.items()}
         t0 = time.perf_counter()
         res = stage_run(st.cfg, Path(st.out if st.out is not None else out), seed=seed if st.seed is None else st.seed,

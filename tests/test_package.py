@@ -74,11 +74,23 @@ def test_module_help():
     out = subprocess.run([sys.executable, "-m", "ntp_lite", "--help"], cwd=REPO, capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    for stage in cli.STAGES:
+    for stage in cli.COMMANDS:
         assert stage in out.stdout
 
 
-@pytest.mark.parametrize("stage", list(cli.STAGES))
+def test_every_pipeline_stage_is_a_subcommand_whose_module_runs_it():
+    """The pipeline's stage table and the command line agree: each stage (DAgger is ``train --dagger-rounds``) has
+    its subcommand, and the function the pipeline calls exists."""
+    import importlib
+
+    from ntp_lite.config import STAGES
+
+    assert [s for s in cli.COMMANDS if s in STAGES] == [s for s in STAGES if s != "dagger"]
+    for stage in STAGES.values():
+        assert callable(getattr(importlib.import_module(stage.module), stage.function))
+
+
+@pytest.mark.parametrize("stage", list(cli.COMMANDS))
 def test_every_subcommand_has_help(stage, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main([stage, "--help"])
