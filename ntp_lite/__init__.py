@@ -27,7 +27,7 @@ _EXPORTS: dict[str, str] = {
     "rollout": "ntp_lite.rollouts",
     "run_episode": "ntp_lite.rollouts",
     "EvalConfig": "ntp_lite.evaluate.scenarios",
-    "TeacherPolicy": "ntp_lite.evaluate.policies",
+    "TeacherPolicy": "ntp_lite.teacher",
     "Policy": "ntp_lite.evaluate.policies",
 }
 _EXPORTS.update({name: "ntp_lite.dataset" for name in (

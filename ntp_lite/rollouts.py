@@ -41,7 +41,7 @@ from ntp_lite.dataset import Episode, generate, open_dataset
 from ntp_lite.layout import ACTION_DIM, OBS_FIELDS
 from ntp_lite.robot import RobotConfig
 from ntp_lite.sim import DigitEnv, EnvConfig, run_lockstep
-from ntp_lite.teacher import Teacher, TeacherConfig
+from ntp_lite.teacher import TeacherConfig, TeacherPolicy
 
 SOURCES = ("teacher", "model_based")
 
@@ -261,14 +261,20 @@ def ou_noise(spec: dict | None, n: int, dt: float, dim: int = ACTION_DIM) -> np.
 
 
 class _Labelled:
-    """The policy of a recorded episode (one env): the teacher labels every tick with its clean target; its target
-    plus the episode's injected noise drives the robot, or the student's action does (DAgger)."""
+    """The policy of a recorded episode (one env): the teacher (:class:`ntp_lite.teacher.TeacherPolicy`) labels every
+    tick with its clean target; its target plus the episode's injected noise drives the robot, or the student's
+    action does (DAgger)."""
 
-    def __init__(self, teacher: Teacher, env: DigitEnv, noise: np.ndarray, student=None):
-        self.teacher, self.env, self.noise, self.student, self.k = teacher, env, noise, student, 0
+    def __init__(self, teacher: TeacherPolicy, noise: np.ndarray, student=None):
+        self.teacher, self.noise, self.student, self.k = teacher, noise, student, 0
+
+    def reset(self, n):
+        self.teacher.reset(n)
+        if self.student is not None:
+            self.student.reset(n)
 
     def act(self, obs):
-        self.label, self.info = self.teacher.act(self.env.data, self.env.command)
+        self.label, self.info = self.teacher.act(obs)[0], self.teacher.infos[0]
         executed = self.student.act(obs)[0] if self.student is not None else self.label + self.noise[self.k]
         self.k += 1
         return executed[None]
@@ -290,19 +296,18 @@ def run_episode(env: DigitEnv, cfg: RolloutConfig, seed: int, *, record_frames: 
     nominal = RobotConfig.default()
     model.geom_solref[floor] = draws.get("floor_solref", list(nominal.floor_solref))
     model.geom_solimp[floor] = draws.get("floor_solimp", [0.9, 0.95, 0.001, 0.5, 2.0])
-    tcfg = dataclasses.replace(cfg.teacher, **draws.get("teacher", {}))
-    teacher = Teacher(model, tcfg, cfg.env.control_dt)
+    labeller = TeacherPolicy(dataclasses.replace(cfg.teacher, **draws.get("teacher", {})))
+    labeller.bind([env])
     schedule = draws["schedule"]
     obs, info = env.reset(seed=int(seed % 2**31),
                           options={"command": schedule[0][1:], "joint_offset": draws.get("joint_offset")})
-    teacher.reset(env.data)
-    if student is not None:
-        student.reset(1)
     n = cfg.env.max_steps
+    policy = _Labelled(labeller, ou_noise(draws.get("action_noise"), n, cfg.env.control_dt), student)
+    policy.reset(1)
+    teacher = labeller.teachers[0]
     obs_l, act_l, pos_l, vel_l, yaw_l, cmd_l, u_l, st_l, frames = [], [], [], [], [], [], [], [], []
     seg = 1
     push = draws.get("push")
-    policy = _Labelled(teacher, env, ou_noise(draws.get("action_noise"), n, cfg.env.control_dt), student)
     obs = obs[None]
     last_info = info
 

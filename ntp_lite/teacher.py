@@ -408,3 +408,35 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+class TeacherPolicy:
+    """The teacher behind the kit's policy interface (``bind(envs)``, ``reset(n)``, ``act(obs)``, ``keep(mask)``:
+    ``ntp_lite.evaluate.Policy``): one controller per env, its privileged state read from that env, not from the
+    observation. ``teachers`` and ``infos`` (each controller's info of the last ``act``: foothold, stance) are what a
+    recording reads besides the targets (``ntp_lite.rollouts``)."""
+
+    def __init__(self, config: TeacherConfig | None = None):
+        self.config = config or TeacherConfig.default()
+        self.envs: list = []
+        self.infos: list[dict] = []
+
+    def bind(self, envs):
+        self.envs = list(envs)
+
+    def reset(self, n):
+        if n != len(self.envs):
+            raise ValueError(f"TeacherPolicy.reset: {n} episodes but {len(self.envs)} bound envs (bind(envs) first)")
+        self.teachers = [Teacher(e.model, self.config, e.config.control_dt) for e in self.envs]
+        for t, e in zip(self.teachers, self.envs, strict=True):
+            t.reset(e.data)
+
+    def act(self, obs):
+        out = [t.act(e.data, e.command) for t, e in zip(self.teachers, self.envs, strict=True)]
+        self.infos = [info for _, info in out]
+        return np.stack([targets for targets, _ in out])
+
+    def keep(self, mask):
+        self.teachers = [t for t, k in zip(self.teachers, mask, strict=True) if k]
+        self.envs = [e for e, k in zip(self.envs, mask, strict=True) if k]
+        self.infos = [i for i, k in zip(self.infos, mask, strict=True) if k] if self.infos else []

@@ -15,7 +15,7 @@ from ntp_lite.geometry import yaw_of
 from ntp_lite.layout import OBS_FIELDS
 from ntp_lite.rollouts import CommandRange
 from ntp_lite.sim import DigitEnv
-from ntp_lite.teacher import Teacher, TeacherConfig
+from ntp_lite.teacher import TeacherConfig, TeacherPolicy
 
 
 class Policy(Protocol):
@@ -36,31 +36,6 @@ def bind(policy: Policy, envs: list[DigitEnv]) -> None:
     """Give a privileged policy the envs it acts in (a policy without ``bind`` sees observations only)."""
     if hasattr(policy, "bind"):
         policy.bind(envs)
-
-
-class TeacherPolicy:
-    """The teacher behind the policy interface: one controller per env, its privileged state read from that env."""
-
-    def __init__(self, config: TeacherConfig | None = None):
-        self.config = config or TeacherConfig.default()
-        self.envs: list[DigitEnv] = []
-
-    def bind(self, envs):
-        self.envs = list(envs)
-
-    def reset(self, n):
-        if n != len(self.envs):
-            raise ValueError(f"TeacherPolicy.reset: {n} episodes but {len(self.envs)} bound envs (bind(envs) first)")
-        self.teachers = [Teacher(e.model, self.config, e.config.control_dt) for e in self.envs]
-        for t, e in zip(self.teachers, self.envs, strict=True):
-            t.reset(e.data)
-
-    def act(self, obs):
-        return np.stack([t.act(e.data, e.command)[0] for t, e in zip(self.teachers, self.envs, strict=True)])
-
-    def keep(self, mask):
-        self.teachers = [t for t, k in zip(self.teachers, mask, strict=True) if k]
-        self.envs = [e for e, k in zip(self.envs, mask, strict=True) if k]
 
 
 @dataclass(frozen=True)
