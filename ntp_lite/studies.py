@@ -117,6 +117,16 @@ PAPER_ABLATIONS = {"baseline": "concat 0.310 / 0.88 · joint 0.310 / 0.88 · sta
                    "separate tokens": "separate 0.299 / 0.98 · aligned 0.299 / 0.98",
                    "non-aligned prediction": "0.338 / 1.05", "staged training": "0.311 / —",
                    "action-only loss": "0.335 / —", "binned predictions": "not tried (named as an alternative)"}
+#: The paper's findings, each a comparison of one row with its reference row: (study, row, reference, what the paper
+#: found for the row against the reference — +1 worse (higher tracking error), -1 better, 0 level —, its numbers).
+PAPER_FINDINGS = (
+    ("ablations", "separate tokens", "baseline", 0, "separate 0.299 m vs concat 0.310 m: about level"),
+    ("ablations", "non-aligned prediction", "separate tokens", 1, "non-aligned 0.338 m vs aligned 0.299 m: worse"),
+    ("ablations", "staged training", "baseline", 0, "staged 0.311 m vs joint 0.310 m: level"),
+    ("ablations", "action-only loss", "baseline", 1, "action-only 0.335 m vs state-action 0.305 m: worse"),
+    ("action_free", "complete + observation-only", "complete only", -1,
+     "with the observation-only trajectories better, and walking backward unseen in actions"),
+)
 TINY_WIDTHS = {"small": 16, "medium": 32, "large": 64}  # the tiny preset's stand-ins for the paper's sizes
 TINY_TEACHER_EPISODES = 4  # the tiny preset's teacher episodes at data scale 1 (its rollouts have 2)
 
@@ -469,6 +479,42 @@ def table(summary: dict):
     if summary["study"] == "ablations":
         df["paper: tracking / prediction"] = [PAPER_ABLATIONS.get(name, "") for name in df.index]
     return df
+
+
+def findings(summary: dict):
+    """The paper's findings (:data:`PAPER_FINDINGS`) read against a study's rows, as a ``pandas.DataFrame``.
+
+    Rule: a row differs from its reference only where the two rows' protocol tracking errors over their training
+    seeds do not overlap (the row's worst seed better than the reference's best, or its best seed worse than the
+    reference's worst); otherwise the difference lies within the seed spread. A finding is *reproduced* when the
+    kit's direction is the paper's (level counts as a direction: a paper "level" is reproduced by overlapping
+    seeds), *within noise* when the paper found a difference and the seeds overlap, *not reproduced* when the
+    kit finds the opposite or a difference the paper did not. A comparison with a row missing, or with fewer than
+    two seeds on either side, is *not measured* (one seed cannot show a spread)."""
+    import pandas as pd
+
+    entries = {e["row"]: e for e in by_row(summary["rows"])}
+    out = []
+    for study, row, ref, paper, paper_text in PAPER_FINDINGS:
+        if study != summary["study"]:
+            continue
+        a, b = entries.get(row), entries.get(ref)
+        seeds = min(len(a["training_seeds"]) if a else 0, len(b["training_seeds"]) if b else 0)
+        kit, verdict = None, "not measured"
+        if seeds >= 2 and None not in (a["protocol_tracking_error_mean"], b["protocol_tracking_error_mean"]):
+            kit = (1 if a["protocol_tracking_error_min"] > b["protocol_tracking_error_max"] else
+                   -1 if a["protocol_tracking_error_max"] < b["protocol_tracking_error_min"] else 0)
+            verdict = ("reproduced" if kit == paper else "within noise" if kit == 0 else "not reproduced")
+        out.append({"row": row, "reference": ref, "paper": paper_text, "seeds": seeds,
+                    "row_tracking_m": a and a["protocol_tracking_error_mean"],
+                    "row_range_m": a and (a["protocol_tracking_error_min"], a["protocol_tracking_error_max"]),
+                    "row_falls": a and a["protocol_falls"],
+                    "reference_tracking_m": b and b["protocol_tracking_error_mean"],
+                    "reference_range_m": b and (b["protocol_tracking_error_min"], b["protocol_tracking_error_max"]),
+                    "reference_falls": b and b["protocol_falls"],
+                    "kit": {None: None, 1: "worse", -1: "better", 0: "level (seeds overlap)"}[kit],
+                    "verdict": verdict})
+    return pd.DataFrame(out)
 
 
 # ---------------------------------------------------------------------------------------------------------------

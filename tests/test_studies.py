@@ -158,3 +158,25 @@ def test_the_table_leaves_a_withdrawn_measurement_out_of_a_rows_mean():
     df = studies.table({"study": "action_free", "rows": rows})
     assert df.loc["a", "command_falls"] == 4 and df.loc["a", "command_tracking_error_mean"] == 0.5
     assert df.loc["b", "command_falls"] is None or np.isnan(df.loc["b", "command_falls"])
+
+
+def test_a_finding_counts_only_where_the_seeds_do_not_overlap():
+    def row(name, seed, err):
+        return {"row": name, "training_seed": seed, "protocol_tracking_error_mean": err, "protocol_falls": 0,
+                "protocol_episodes": 245, "val_prediction_error": 0.1}
+
+    base = [row("baseline", s, e) for s, e in enumerate((0.25, 0.27, 0.29))]
+    worse = [row("action-only loss", s, e) for s, e in enumerate((0.30, 0.33, 0.31))]  # every seed above baseline's
+    overlapping = [row("separate tokens", s, e) for s, e in enumerate((0.24, 0.30, 0.26))]
+    one_seed = [row("staged training", 0, 0.5)]
+    f = studies.findings({"study": "ablations", "rows": base + worse + overlapping + one_seed}).set_index("row")
+    assert f.loc["action-only loss", "verdict"] == "reproduced" and f.loc["action-only loss", "kit"] == "worse"
+    assert f.loc["separate tokens", "verdict"] == "reproduced"  # the paper found them level, and so do the seeds
+    assert f.loc["non-aligned prediction", "verdict"] == "not measured"  # its row did not run
+    assert f.loc["staged training", "verdict"] == "not measured"  # one seed shows no spread
+    better = [row("action-only loss", s, e) for s, e in enumerate((0.20, 0.21, 0.22))]
+    f = studies.findings({"study": "ablations", "rows": base + better}).set_index("row")
+    assert f.loc["action-only loss", "verdict"] == "not reproduced" and f.loc["action-only loss", "kit"] == "better"
+    close = [row("action-only loss", s, e) for s, e in enumerate((0.28, 0.33, 0.31))]  # overlaps baseline's 0.29
+    assert studies.findings({"study": "ablations", "rows": base + close}).set_index("row").loc[
+        "action-only loss", "verdict"] == "within noise"
