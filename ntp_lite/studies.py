@@ -368,10 +368,13 @@ def provenance() -> dict:
     except (OSError, subprocess.SubprocessError):
         commit = None
     cpu = platform.processor() or platform.machine()
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("model name"))
-    except (OSError, StopIteration):
+    try:  # the model name alone hides the CPU's generation, and another one trains other weights bit for bit
+        info = dict(line.split(":", 1) for line in Path("/proc/cpuinfo").read_text().split("\n\n")[0].splitlines()
+                    if ":" in line)
+        info = {k.strip(): v.strip() for k, v in info.items()}
+        cpu = (f"{info['model name']} (family {info.get('cpu family', '?')} model {info.get('model', '?')}, "
+               f"{'AVX-512' if 'avx512f' in info.get('flags', '').split() else 'no AVX-512'})")
+    except (OSError, KeyError, ValueError):
         pass
     return {"commit": commit, "machine": f"{cpu}, {os.cpu_count()} cores"}
 
