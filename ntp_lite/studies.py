@@ -493,7 +493,7 @@ def findings(summary: dict):
     kit's direction is the paper's (level counts as a direction: a paper "level" is reproduced by overlapping
     seeds), *within noise* when the paper found a difference and the seeds overlap, *not reproduced* when the
     kit finds the opposite or a difference the paper did not. A comparison with a row missing, or with fewer than
-    two seeds on either side, is *not measured* (one seed cannot show a spread)."""
+    three seeds on either side, is *not measured* (the kit's rule for a lever: it holds at three seeds or more)."""
     import pandas as pd
 
     entries = {e["row"]: e for e in by_row(summary["rows"])}
@@ -504,7 +504,7 @@ def findings(summary: dict):
         a, b = entries.get(row), entries.get(ref)
         seeds = min(len(a["training_seeds"]) if a else 0, len(b["training_seeds"]) if b else 0)
         kit, verdict = None, "not measured"
-        if seeds >= 2 and None not in (a["protocol_tracking_error_mean"], b["protocol_tracking_error_mean"]):
+        if seeds >= 3 and None not in (a["protocol_tracking_error_mean"], b["protocol_tracking_error_mean"]):
             kit = (1 if a["protocol_tracking_error_min"] > b["protocol_tracking_error_max"] else
                    -1 if a["protocol_tracking_error_max"] < b["protocol_tracking_error_min"] else 0)
             verdict = ("reproduced" if kit == paper else "within noise" if kit == 0 else "not reproduced")
