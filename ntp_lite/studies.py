@@ -33,7 +33,9 @@ student walks) with one thing changed, so that a difference is one lever's on th
 * ``correlation``: every model of the others (rows that resolve to the same model count once), tracking error vs
   held-out prediction error, Pearson r with a bootstrap 95 % CI over the models (paper: r = 0.87 over 14 models;
   the action-only model has no state prediction, hence no prediction error, as in the paper). The prediction error
-  is the run's final weights'; a row in the loop tracks with the weights selection chose among its last ones.
+  is the run's final weights', on teacher episodes no row trained on, the same for every row (:data:`HELDOUT_SEED`:
+  each run's own ``val_prediction_error`` is on the episodes its training seed held out, which differ by seed); a
+  row in the loop tracks with the weights selection chose among its last ones.
 """
 
 from __future__ import annotations
@@ -127,6 +129,10 @@ PAPER_FINDINGS = (
     ("action_free", "complete + observation-only", "complete only", -1,
      "with the observation-only trajectories better, and walking backward unseen in actions"),
 )
+#: The teacher episodes every row's model is scored on for the correlation (the preset's teacher rollouts at this
+#: data seed, never trained on: each run holds out other episodes for its own ``val_prediction_error``, by seed)
+HELDOUT_SEED = 1_000_000
+HELDOUT_EPISODES = {"tiny": 2, "default": 60, "paper": 60}
 TINY_WIDTHS = {"small": 16, "medium": 32, "large": 64}  # the tiny preset's stand-ins for the paper's sizes
 TINY_TEACHER_EPISODES = 4  # the tiny preset's teacher episodes at data scale 1 (its rollouts have 2)
 
@@ -186,10 +192,11 @@ def data_steps(row: Row, preset: str) -> list:
 
 
 def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list[str]:
-    """The row's dataset folders, built by the rollout / retarget stages where missing."""
+    """The row's dataset folders, built by the rollout / retarget stages where missing (and the held-out episodes)."""
     from ntp_lite import pipeline
 
-    return [r["dataset"] for r in pipeline.run(data_steps(row, preset), out, seed=seed, jobs=jobs).values()]
+    res = pipeline.run([*data_steps(row, preset), heldout_step(preset)], out, seed=seed, jobs=jobs)
+    return [r["dataset"] for k, r in res.items() if k != "heldout"]
 
 
 def train_config(row: Row, preset: str):
@@ -208,9 +215,10 @@ def train_config(row: Row, preset: str):
 
 
 def steps(row: Row, preset: str) -> list:
-    """The row as a recipe (:mod:`ntp_lite.pipeline`): its data, its training at its own training seed
-    (``Row.seed``), with ``Row.loop`` the selection among its kept weights inside the command-feedback loop, and one
-    evaluation per scenario of the student it trains (inside the loop with ``Row.loop``)."""
+    """The row as a recipe (:mod:`ntp_lite.pipeline`): its data, the held-out teacher episodes its model is scored
+    on (:func:`heldout_step`), its training at its own training seed (``Row.seed``), with ``Row.loop`` the selection
+    among its kept weights inside the command-feedback loop, and one evaluation per scenario of the student it trains
+    (inside the loop with ``Row.loop``)."""
     from ntp_lite import evaluate, selection
     from ntp_lite.pipeline import Result, Step
 
@@ -219,13 +227,24 @@ def steps(row: Row, preset: str) -> list:
     train = Step("train", "train", train_config(row, preset),
                  {"data": [Result(d.key, "dataset") for d in data], "progress": False}, seed=row.seed)
     if not row.loop:
-        return [*data, train, *(Step(sc, "evaluate", ecfg, {"policy": Result("train", "checkpoint"), "scenario": sc})
-                                for sc in row.scenarios)]
+        return [*data, heldout_step(preset), train,
+                *(Step(sc, "evaluate", ecfg, {"policy": Result("train", "checkpoint"), "scenario": sc})
+                  for sc in row.scenarios)]
     loop = evaluate.CommandFeedback()
     select = Step("select", "select", selection.in_the_loop(preset), {"checkpoints": [Result("train", "workdir")]})
-    return [*data, train, select, *(Step(sc, "evaluate", ecfg, {"policy": Result("select", "checkpoint"),
-                                                                "scenario": sc, "feedback": loop})
-                                    for sc in row.scenarios)]
+    return [*data, heldout_step(preset), train, select,
+            *(Step(sc, "evaluate", ecfg, {"policy": Result("select", "checkpoint"), "scenario": sc, "feedback": loop})
+              for sc in row.scenarios)]
+
+
+def heldout_step(preset: str):
+    """The rollout of the held-out teacher episodes (:data:`HELDOUT_SEED`), the same for every row and data seed."""
+    from ntp_lite import rollouts
+    from ntp_lite.pipeline import Step
+
+    cfg = rollouts.RolloutConfig.for_source("teacher", preset)
+    return Step("heldout", "rollout", dataclasses.replace(cfg, episodes=HELDOUT_EPISODES.get(preset, 60)),
+                {"progress": False}, seed=HELDOUT_SEED)
 
 
 def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
@@ -235,11 +254,15 @@ def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
     t0 = time.perf_counter()
     res = pipeline.run(steps(row, preset), out, seed=seed, jobs=jobs)
     tr, evals, chosen = res["train"], {sc: res[sc] for sc in row.scenarios}, res.get("select")
+    from ntp_lite.train import heldout_error
+
+    heldout = heldout_error(tr["checkpoint"], res["heldout"]["dataset"])["heldout_prediction_error"]
     return {"row": row.name, "model": row.model, "train": row.train, "sources": list(row.sources),
             "data_scale": row.data_scale, **({"data": row.data} if row.data else {}), "training_seed": row.seed,
             "loop": row.loop,
             "checkpoint": (chosen or tr)["checkpoint"], "selected_step": chosen["step"] if chosen else None,
             "n_params": tr["n_params"], "val_prediction_error": tr["val_prediction_error"],
+            "heldout_prediction_error": heldout,
             "trained": not tr.get("reused", False),
             **{f"{sc}_{k}": evals[sc].get(k) for sc in row.scenarios
                for k in ("tracking_error_mean", "tracking_error_ci95", "fall_rate", "falls", "episodes")},
@@ -248,10 +271,11 @@ def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
 
 
 def correlation(results: list[dict], *, bootstrap: int = 2000, seed: int = 0) -> dict:
-    """Pearson r between held-out prediction error and protocol tracking error over the rows, with a bootstrap
-    95 % CI (resampling models)."""
-    pairs = np.array([(r["val_prediction_error"], r["protocol_tracking_error_mean"]) for r in results
-                      if r.get("val_prediction_error") is not None and r.get("protocol_tracking_error_mean")
+    """Pearson r between the prediction error on the common held-out teacher episodes (``heldout_prediction_error``,
+    :data:`HELDOUT_SEED`) and protocol tracking error over the rows, with a bootstrap 95 % CI (resampling models). A
+    row without it (shipped before it was measured, or action-only) is left out of ``models``."""
+    pairs = np.array([(r["heldout_prediction_error"], r["protocol_tracking_error_mean"]) for r in results
+                      if r.get("heldout_prediction_error") is not None and r.get("protocol_tracking_error_mean")
                       is not None], float)
     if len(pairs) < 3:
         return {"pearson_r": None, "pearson_r_ci95": None, "models": len(pairs)}
@@ -456,13 +480,15 @@ def by_row(results: list[dict]) -> list[dict]:
     for name, rs in groups.items():
         err = [r["protocol_tracking_error_mean"] for r in rs if r.get("protocol_tracking_error_mean") is not None]
         pred = [r["val_prediction_error"] for r in rs if r.get("val_prediction_error") is not None]
+        held = [r["heldout_prediction_error"] for r in rs if r.get("heldout_prediction_error") is not None]
         out.append({"row": name, "training_seeds": [r["training_seed"] for r in rs],
                     "protocol_tracking_error_mean": float(np.mean(err)) if err else None,
                     "protocol_tracking_error_min": min(err) if err else None,
                     "protocol_tracking_error_max": max(err) if err else None,
                     "protocol_falls": [r.get("protocol_falls") for r in rs],
                     "protocol_episodes": rs[0].get("protocol_episodes"),
-                    "val_prediction_error": float(np.mean(pred)) if pred else None})
+                    "val_prediction_error": float(np.mean(pred)) if pred else None,
+                    "heldout_prediction_error": float(np.mean(held)) if held else None})
     return out
 
 
@@ -473,7 +499,8 @@ def table(summary: dict):
 
     df = pd.DataFrame(by_row(summary["rows"])).set_index("row")
     df = df[["training_seeds", "protocol_tracking_error_mean", "protocol_tracking_error_min",
-             "protocol_tracking_error_max", "protocol_falls", "protocol_episodes", "val_prediction_error"]]
+             "protocol_tracking_error_max", "protocol_falls", "protocol_episodes", "val_prediction_error",
+             "heldout_prediction_error"]]
     for col in ("command_tracking_error_mean", "command_falls"):  # a withdrawn measurement (None) is left out
         if any(col in r for r in summary["rows"]):
             vals = [[r[col] for r in summary["rows"] if r["row"] == name and r.get(col) is not None]
@@ -557,7 +584,7 @@ def run_cli(args) -> dict:
             ship_rows(s)
     return {name: {"rows": [{k: r.get(k) for k in ("row", "training_seed", "loop", "selected_step",
                                                    "protocol_tracking_error_mean", "protocol_falls",
-                                                   "val_prediction_error", "source")}
+                                                   "val_prediction_error", "heldout_prediction_error", "source")}
                             for r in s["rows"]],
                    **({"correlation": s["correlation"]} if "correlation" in s else {}),
                    "wall_s": s["wall_s"], "results": str(Path(args.out) / "studies" / f"{name}.json"),

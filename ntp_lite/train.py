@@ -611,6 +611,22 @@ def load_model(path: str | Path, device="cpu") -> tuple[NTPTransformer, Normaliz
     return model, normalizer
 
 
+def heldout_error(checkpoint: str | Path, datasets, max_windows: int = 2048) -> dict[str, float | None]:
+    """The paper's prediction error of ``checkpoint`` on ``datasets`` (teacher episodes it never trained on), the same
+    windows whatever model asks: up to ``max_windows`` of them, drawn by a fixed rule (rng seed 0), each model's own
+    statistics normalising them. A run's ``val_prediction_error`` is measured on the episodes its training seed
+    held out, which differ between seeds; comparing models needs one set (``studies``' correlation)."""
+    model, normalizer = load_model(checkpoint)
+    data = open_data(datasets)
+    _check_dims(data, model.cfg)
+    windows = EpisodeWindows([e for ds in data for e in ds.episodes], model.cfg, normalizer)
+    idx = np.arange(len(windows))
+    if len(idx) > max_windows:
+        idx = np.sort(np.random.default_rng(0).choice(idx, max_windows, replace=False))
+    err = validation_error(model, windows, idx, torch.device("cpu"))
+    return {k.replace("val_", "heldout_"): v for k, v in err.items()}
+
+
 def check_data_fits(checkpoint: str | Path, datasets) -> None:
     """Raise :class:`TrainError` if ``datasets`` do not have the checkpoint's observation/action sizes."""
     model, _ = load_model(checkpoint)

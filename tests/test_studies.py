@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -45,11 +46,11 @@ def test_a_row_changes_a_sources_data_config_in_the_override_dialect():
 
 
 def test_correlation_with_bootstrap():
-    rows = [{"val_prediction_error": x, "protocol_tracking_error_mean": 2 * x + 1} for x in np.linspace(0, 1, 8)]
+    rows = [{"heldout_prediction_error": x, "protocol_tracking_error_mean": 2 * x + 1} for x in np.linspace(0, 1, 8)]
     c = studies.correlation(rows, bootstrap=200)
     assert c["pearson_r"] == pytest.approx(1.0) and c["models"] == 8 and c["pearson_r_ci95"][0] > 0.99
     rng = np.random.default_rng(0)
-    noisy = [{"val_prediction_error": float(x), "protocol_tracking_error_mean": float(y)}
+    noisy = [{"heldout_prediction_error": float(x), "protocol_tracking_error_mean": float(y)}
              for x, y in rng.normal(size=(30, 2))]
     c = studies.correlation(noisy, bootstrap=500)
     assert abs(c["pearson_r"]) < 0.5 and c["pearson_r_ci95"][0] < c["pearson_r"] < c["pearson_r_ci95"][1]
@@ -180,3 +181,20 @@ def test_a_finding_counts_only_where_the_seeds_do_not_overlap():
     close = [row("action-only loss", s, e) for s, e in enumerate((0.28, 0.33, 0.31))]  # overlaps baseline's 0.29
     assert studies.findings({"study": "ablations", "rows": base + close}).set_index("row").loc[
         "action-only loss", "verdict"] == "within noise"
+
+
+def test_every_row_is_scored_on_the_same_heldout_episodes(tmp_path, monkeypatch):
+    """The correlation's prediction error: each model (its final weights) on one set of teacher episodes no row
+    trained on, whatever the training seed held out for its own validation."""
+    from ntp_lite import pipeline
+    from ntp_lite.train import heldout_error
+
+    monkeypatch.setenv("NTP_LITE_TINY", "1")
+    rows = studies.run("seeds", tmp_path, limit=2)["rows"]
+    held = pipeline.run([studies.heldout_step("tiny")], tmp_path, seed=123)["heldout"]  # its own seed, not the run's
+    folder = held["dataset"]
+    again = [heldout_error(Path(r["checkpoint"]).parent / "model.safetensors", folder)["heldout_prediction_error"]
+             for r in rows]
+    assert again == [r["heldout_prediction_error"] for r in rows] and all(np.isfinite(again))
+    assert again[0] != again[1]  # two models, one set of episodes
+    assert len(list((tmp_path / "datasets").glob("teacher-*"))) == 2  # the training data and the held-out episodes
