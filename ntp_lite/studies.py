@@ -133,6 +133,7 @@ PAPER_FINDINGS = (
 #: data seed, never trained on: each run holds out other episodes for its own ``val_prediction_error``, by seed)
 HELDOUT_SEED = 1_000_000
 HELDOUT_EPISODES = {"tiny": 2, "default": 60, "paper": 60}
+HELDOUT_WINDOWS = 2048  # windows of them each model is scored on (``train.heldout_error``)
 TINY_WIDTHS = {"small": 16, "medium": 32, "large": 64}  # the tiny preset's stand-ins for the paper's sizes
 TINY_TEACHER_EPISODES = 4  # the tiny preset's teacher episodes at data scale 1 (its rollouts have 2)
 
@@ -192,11 +193,24 @@ def data_steps(row: Row, preset: str) -> list:
 
 
 def datasets(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> list[str]:
-    """The row's dataset folders, built by the rollout / retarget stages where missing (and the held-out episodes)."""
+    """The row's dataset folders, built by the rollout / retarget stages where missing."""
     from ntp_lite import pipeline
 
-    res = pipeline.run([*data_steps(row, preset), heldout_step(preset)], out, seed=seed, jobs=jobs)
-    return [r["dataset"] for k, r in res.items() if k != "heldout"]
+    return [r["dataset"] for r in pipeline.run(data_steps(row, preset), out, seed=seed, jobs=jobs).values()]
+
+
+def heldout(preset: str, out: Path, jobs: int = 1) -> str:
+    """The held-out teacher episodes' dataset folder (:func:`heldout_step`), built where missing."""
+    from ntp_lite import pipeline
+
+    return pipeline.run([heldout_step(preset)], out, jobs=jobs)["heldout"]["dataset"]
+
+
+def heldout_set(preset: str) -> str:
+    """What a row's ``heldout_prediction_error`` was scored on (the held-out rollout's config and seed, the windows):
+    the correlation compares only rows scored on the current set."""
+    step = heldout_step(preset)
+    return config_hash(step.cfg, step.seed, HELDOUT_WINDOWS)
 
 
 def train_config(row: Row, preset: str):
@@ -256,13 +270,15 @@ def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
     tr, evals, chosen = res["train"], {sc: res[sc] for sc in row.scenarios}, res.get("select")
     from ntp_lite.train import heldout_error
 
-    heldout = heldout_error(tr["checkpoint"], res["heldout"]["dataset"])["heldout_prediction_error"]
+    # the weights the row tracks with (the selected ones in the loop), as its tracking error is theirs
+    heldout = heldout_error((chosen or tr)["checkpoint"], res["heldout"]["dataset"],
+                            HELDOUT_WINDOWS)["heldout_prediction_error"]
     return {"row": row.name, "model": row.model, "train": row.train, "sources": list(row.sources),
             "data_scale": row.data_scale, **({"data": row.data} if row.data else {}), "training_seed": row.seed,
             "loop": row.loop,
             "checkpoint": (chosen or tr)["checkpoint"], "selected_step": chosen["step"] if chosen else None,
             "n_params": tr["n_params"], "val_prediction_error": tr["val_prediction_error"],
-            "heldout_prediction_error": heldout,
+            "heldout_prediction_error": heldout, "heldout_set": heldout_set(preset),
             "trained": not tr.get("reused", False),
             **{f"{sc}_{k}": evals[sc].get(k) for sc in row.scenarios
                for k in ("tracking_error_mean", "tracking_error_ci95", "fall_rate", "falls", "episodes")},
@@ -273,7 +289,9 @@ def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
 def correlation(results: list[dict], *, bootstrap: int = 2000, seed: int = 0) -> dict:
     """Pearson r between the prediction error on the common held-out teacher episodes (``heldout_prediction_error``,
     :data:`HELDOUT_SEED`) and protocol tracking error over the rows, with a bootstrap 95 % CI (resampling models). A
-    row without it (shipped before it was measured, or action-only) is left out of ``models``."""
+    row without it (shipped before it was measured, or action-only) or scored on another held-out set than the
+    current one (:func:`heldout_set` of its preset) is left out of ``models``."""
+    results = [r for r in results if "preset" not in r or r.get("heldout_set") == heldout_set(r["preset"])]
     pairs = np.array([(r["heldout_prediction_error"], r["protocol_tracking_error_mean"]) for r in results
                       if r.get("heldout_prediction_error") is not None and r.get("protocol_tracking_error_mean")
                       is not None], float)
@@ -298,8 +316,8 @@ def plan(study: str, seeds: tuple[int, ...] | None = None, names: tuple[str, ...
     if names is not None:
         unknown = [n for n in names if n not in {r.name for r in chosen}]
         if unknown or not names:
-            raise ConfigError(f"--row: {unknown[0] if unknown else ''!r} is not a row of study {study!r}; its rows: "
-                              + ", ".join(repr(r.name) for r in chosen))
+            raise ConfigError((f"--row: {unknown[0]!r} is not a row of study {study!r}" if unknown else
+                               "--row: no row named") + "; its rows: " + ", ".join(repr(r.name) for r in chosen))
         chosen = [r for r in chosen if r.name in names]
     out, seen = [], set()
     for row in chosen:
@@ -426,7 +444,7 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     """Run ``study`` (or ``all``) under ``out``; writes ``out/studies/<study>.json`` and returns its rows.
 
     ``seeds``: the training seeds every row runs at (None: each row's own). ``names``: only those rows (not with
-    ``all``; the file then holds only them, ``complete`` saying whether they are the whole study). ``limit``: only
+    ``all``; written to ``<study>.rows.json``, ``complete`` saying whether they are the whole study). ``limit``: only
     the first ``limit`` (row, seed) runs (a deliberate stop, to resume later). ``use_shipped``: a run whose config
     hash is among the shipped rows is taken from there, not rerun. ``executor``: ``local`` runs the rows here one
     after another (each stage with ``jobs`` workers); ``submitit-local`` and ``slurm`` submit them as jobs
@@ -448,8 +466,9 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     hashes = [row_hash(r, preset, seed) for r in todo]
     shipped = {r["config_hash"]: r for r in shipped_rows()} if use_shipped else {}
     runs = {h: r for h, r in zip(hashes, todo, strict=True) if h not in shipped}  # one run per distinct config
-    if executor != "local":  # every distinct dataset first, each by one job
+    if executor != "local" and runs:  # every distinct dataset first, each by one job (the held-out set by one more)
         need = {config_hash(data_configs(x, preset)): x for x in runs.values()}
+        _map(heldout, [(preset, out, jobs)], executor, out / "studies" / "jobs", partition, timeout_min)
         _map(datasets, [(r, preset, seed, out, jobs) for r in need.values()], executor, out / "studies" / "jobs",
              partition, timeout_min)
     done = _map(run_row, [(r, preset, seed, out, jobs) for r in runs.values()], executor, out / "studies" / "jobs",
@@ -465,14 +484,16 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
                "complete": len(todo) == len(plan(study, seeds)), "wall_s": round(time.perf_counter() - t0, 2)}
     if study == "correlation":
         summary["correlation"] = correlation(results, seed=seed)
-    atomic_write_text(out / "studies" / f"{study}.json", json.dumps(summary, indent=1, default=str) + "\n")
+    # a run of some rows only (``names``) does not overwrite the whole study's file
+    name = f"{study}.json" if names is None else f"{study}.rows.json"
+    atomic_write_text(out / "studies" / name, json.dumps(summary, indent=1, default=str) + "\n")
     return summary
 
 
 def by_row(results: list[dict]) -> list[dict]:
     """One entry per row name over its training seeds: the seeds, the protocol tracking error's mean, min and max,
-    the falls at each seed and the held-out prediction error's mean (the spread is what a difference is read
-    against)."""
+    the falls at each seed and the means of each run's own validation error and of the common held-out error (the
+    spread is what a difference is read against)."""
     groups: dict[str, list[dict]] = {}
     for r in results:
         groups.setdefault(r["row"], []).append(r)
@@ -520,16 +541,20 @@ def findings(summary: dict):
     kit's direction is the paper's (level counts as a direction: a paper "level" is reproduced by overlapping
     seeds), *within noise* when the paper found a difference and the seeds overlap, *not reproduced* when the
     kit finds the opposite or a difference the paper did not. A comparison with a row missing, or with fewer than
-    three seeds on either side, is *not measured* (the kit's rule for a lever: it holds at three seeds or more)."""
+    three measured seeds on either side, is *not measured* (the kit's rule for a lever: it holds at three seeds or
+    more). The verdict reads the protocol tracking error only (a fall adds to it); falls and the unseen commands
+    are shown, not judged."""
     import pandas as pd
 
     entries = {e["row"]: e for e in by_row(summary["rows"])}
+    measured = {name: len({(r.get("seed"), r["training_seed"]) for r in summary["rows"] if r["row"] == name
+                           and r.get("protocol_tracking_error_mean") is not None}) for name in entries}
     out = []
     for study, row, ref, paper, paper_text in PAPER_FINDINGS:
         if study != summary["study"]:
             continue
         a, b = entries.get(row), entries.get(ref)
-        seeds = min(len(a["training_seeds"]) if a else 0, len(b["training_seeds"]) if b else 0)
+        seeds = min(measured.get(row, 0), measured.get(ref, 0))
         kit, verdict = None, "not measured"
         if seeds >= 3 and None not in (a["protocol_tracking_error_mean"], b["protocol_tracking_error_mean"]):
             kit = (1 if a["protocol_tracking_error_min"] > b["protocol_tracking_error_max"] else
@@ -544,7 +569,9 @@ def findings(summary: dict):
                     "reference_falls": b and b["protocol_falls"],
                     "kit": {None: None, 1: "worse", -1: "better", 0: "level (seeds overlap)"}[kit],
                     "verdict": verdict})
-    return pd.DataFrame(out)
+    return pd.DataFrame(out, columns=["row", "reference", "paper", "seeds", "row_tracking_m", "row_range_m",
+                                      "row_falls", "reference_tracking_m", "reference_range_m", "reference_falls",
+                                      "kit", "verdict"])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -587,6 +614,8 @@ def run_cli(args) -> dict:
                                                    "val_prediction_error", "heldout_prediction_error", "source")}
                             for r in s["rows"]],
                    **({"correlation": s["correlation"]} if "correlation" in s else {}),
-                   "wall_s": s["wall_s"], "results": str(Path(args.out) / "studies" / f"{name}.json"),
+                   "wall_s": s["wall_s"],
+                   "results": str(Path(args.out) / "studies" / (name + (".json" if args.rows is None
+                                                                         else ".rows.json"))),
                    **({"shipped": str(SHIPPED_ROWS)} if args.ship else {})}
             for name, s in studies.items()}

@@ -51,7 +51,7 @@ from ntp_lite.config import (
 )
 from ntp_lite.inverse_dynamics import INPUTS_ONLY, InverseDynamics, action_targets
 from ntp_lite.layout import mirror_action, mirror_obs
-from ntp_lite.model import ModelConfig, ModelError, NTPTransformer
+from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_sq
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -611,20 +611,37 @@ def load_model(path: str | Path, device="cpu") -> tuple[NTPTransformer, Normaliz
     return model, normalizer
 
 
+@torch.no_grad()
 def heldout_error(checkpoint: str | Path, datasets, max_windows: int = 2048) -> dict[str, float | None]:
-    """The paper's prediction error of ``checkpoint`` on ``datasets`` (teacher episodes it never trained on), the same
-    windows whatever model asks: up to ``max_windows`` of them, drawn by a fixed rule (rng seed 0), each model's own
-    statistics normalising them. A run's ``val_prediction_error`` is measured on the episodes its training seed
-    held out, which differ between seeds; comparing models needs one set (``studies``' correlation)."""
+    """The paper's prediction error (state MSE + action MSE) of ``checkpoint`` on ``datasets`` (teacher episodes it
+    never trained on), the same windows and the same units whatever model asks: up to ``max_windows`` windows drawn
+    by a fixed rule (rng seed 0); each model normalises its inputs with its own statistics, and its errors are
+    rescaled to the held-out episodes' own statistics, so models trained on other data are scored alike. A run's
+    ``val_prediction_error`` is on the episodes its training seed held out, in its own units; comparing models
+    needs one set (``studies``' correlation)."""
     model, normalizer = load_model(checkpoint)
     data = open_data(datasets)
     _check_dims(data, model.cfg)
-    windows = EpisodeWindows([e for ds in data for e in ds.episodes], model.cfg, normalizer)
+    episodes = [e for ds in data for e in ds.episodes]
+    windows = EpisodeWindows(episodes, model.cfg, normalizer)
+    fixed = Normalizer.from_episodes(episodes)
+    scale = torch.as_tensor(np.concatenate([normalizer.obs_std / fixed.obs_std, normalizer.act_std / fixed.act_std])
+                            ** 2, dtype=torch.float32)
     idx = np.arange(len(windows))
     if len(idx) > max_windows:
         idx = np.sort(np.random.default_rng(0).choice(idx, max_windows, replace=False))
-    err = validation_error(model, windows, idx, torch.device("cpu"))
-    return {k.replace("val_", "heldout_"): v for k, v in err.items()}
+    model.eval()
+    m, tot = model.cfg.obs_dim, np.zeros(4)
+    for lo in range(0, len(idx), 512):
+        b = windows.batch(idx[lo:lo + 512])
+        pred, _ = model(*b.inputs())
+        sq, mask = masked_sq(pred, b.targets, b.loss_mask) * scale, b.loss_mask
+        tot += [float(sq[..., :m].sum()), float(mask[..., :m].sum()), float(sq[..., m:].sum()),
+                float(mask[..., m:].sum())]
+    state = tot[0] / tot[1] if tot[1] else None
+    action = tot[2] / tot[3] if tot[3] else None
+    both = state + action if state is not None and action is not None else None
+    return {"heldout_prediction_error": both, "heldout_state_error": state, "heldout_action_error": action}
 
 
 def check_data_fits(checkpoint: str | Path, datasets) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -144,6 +143,7 @@ def test_a_study_runs_only_the_rows_named(tmp_path, monkeypatch):
     part = studies.run("seeds", tmp_path, names=("baseline, seed 2", "baseline, seed 0"))
     assert [r["row"] for r in part["rows"]] == ["baseline, seed 0", "baseline, seed 2"]  # the study's order
     assert not part["complete"] and all(r["trained"] for r in part["rows"])
+    assert (tmp_path / "studies" / "seeds.rows.json").is_file() and not (tmp_path / "studies" / "seeds.json").exists()
     full = studies.run("seeds", tmp_path)
     assert full["complete"] and [r["trained"] for r in full["rows"]] == [False, True, False]
 
@@ -178,14 +178,22 @@ def test_a_finding_counts_only_where_the_seeds_do_not_overlap():
     better = [row("action-only loss", s, e) for s, e in enumerate((0.20, 0.21, 0.22))]
     f = studies.findings({"study": "ablations", "rows": base + better}).set_index("row")
     assert f.loc["action-only loss", "verdict"] == "not reproduced" and f.loc["action-only loss", "kit"] == "better"
+    repeated = [row("action-only loss", 0, e) for e in (0.30, 0.33, 0.31)]  # three runs of one seed
+    assert studies.findings({"study": "ablations", "rows": base + repeated}).set_index("row").loc[
+        "action-only loss", "verdict"] == "not measured"
+    unmeasured = base[:1] + [{**r, "protocol_tracking_error_mean": None} for r in base[1:]]
+    assert studies.findings({"study": "ablations", "rows": unmeasured + worse}).set_index("row").loc[
+        "action-only loss", "verdict"] == "not measured"
+    assert studies.findings({"study": "scaling", "rows": base}).empty  # no finding of the paper's in it
     close = [row("action-only loss", s, e) for s, e in enumerate((0.28, 0.33, 0.31))]  # overlaps baseline's 0.29
     assert studies.findings({"study": "ablations", "rows": base + close}).set_index("row").loc[
         "action-only loss", "verdict"] == "within noise"
 
 
 def test_every_row_is_scored_on_the_same_heldout_episodes(tmp_path, monkeypatch):
-    """The correlation's prediction error: each model (its final weights) on one set of teacher episodes no row
-    trained on, whatever the training seed held out for its own validation."""
+    """The correlation's prediction error: each model (the weights it tracks with) on one set of teacher episodes no
+    row trained on, whatever the training seed held out for its own validation; a row scored on another set, or on
+    none, is left out of the correlation."""
     from ntp_lite import pipeline
     from ntp_lite.train import heldout_error
 
@@ -193,8 +201,13 @@ def test_every_row_is_scored_on_the_same_heldout_episodes(tmp_path, monkeypatch)
     rows = studies.run("seeds", tmp_path, limit=2)["rows"]
     held = pipeline.run([studies.heldout_step("tiny")], tmp_path, seed=123)["heldout"]  # its own seed, not the run's
     folder = held["dataset"]
-    again = [heldout_error(Path(r["checkpoint"]).parent / "model.safetensors", folder)["heldout_prediction_error"]
+    again = [heldout_error(r["checkpoint"], folder, studies.HELDOUT_WINDOWS)["heldout_prediction_error"]
              for r in rows]
     assert again == [r["heldout_prediction_error"] for r in rows] and all(np.isfinite(again))
     assert again[0] != again[1]  # two models, one set of episodes
     assert len(list((tmp_path / "datasets").glob("teacher-*"))) == 2  # the training data and the held-out episodes
+    assert {r["heldout_set"] for r in rows} == {studies.heldout_set("tiny")}
+    pts = [{**r, "protocol_tracking_error_mean": float(x)} for r in rows for x in (0.1, 0.2)]
+    assert studies.correlation(pts)["models"] == 4
+    other = [{**pts[0], "heldout_set": "elsewhere"}, {**pts[1], "heldout_prediction_error": None}, *pts[2:]]
+    assert studies.correlation(other)["models"] == 2
