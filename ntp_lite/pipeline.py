@@ -80,8 +80,8 @@ def run(steps: Sequence[Step], out: str | Path, *, seed: int = 0, jobs: int = 1,
     check(steps)
     results: dict[str, dict] = {}
     for st in steps:
-        stage = STAGES[st.stage]  # stages load torch / MuJoCo: imported when run
-        stage_run = getattr(importlib.import_module(stage.module), stage.function)
+        stage = STAGES[st.stage]
+        stage_run = getattr(importlib.import_module(stage.module), stage.function)  # torch / MuJoCo: loaded when run
         inputs = {k: _resolve(v, results) for k, v in st.inputs.items()}
         t0 = time.perf_counter()
         res = stage_run(st.cfg, Path(st.out if st.out is not None else out), seed=seed if st.seed is None else st.seed,
@@ -92,4 +92,4 @@ def run(steps: Sequence[Step], out: str | Path, *, seed: int = 0, jobs: int = 1,
     return results
 
 
-__all__ = ["STAGES", "Result", "Step", "check", "run"]
+__all__ = ["Result", "Step", "check", "run"]  # the stage table itself: ntp_lite.config.STAGES

@@ -44,9 +44,9 @@ from ntp_lite.config import (
     to_dict,
 )
 
-# the evaluation in four modules: scenarios (settings and case tables), policies (the policy interface, the teacher,
-# the command-feedback loop, factories), runner (batched episodes), metrics (tracking error and summaries); this
-# package is the ``evaluate`` stage and re-exports their API
+# the evaluation in four modules: scenarios (settings and case tables), policies (the policy interface, the
+# command-feedback loop, factories; the teacher's adapter re-exported from ntp_lite.teacher), runner (batched
+# episodes), metrics (tracking error and summaries); this package is the ``evaluate`` stage and re-exports their API
 from ntp_lite.evaluate.metrics import (  # noqa: F401
     EvalResult,
     bootstrap_ci,

@@ -1,5 +1,6 @@
-"""The one policy interface (``reset(n)``, ``act(obs)``, ``keep(mask)``), the teacher behind it, the opt-in
-command-feedback loop around a student, and the picklable factories the runner's workers build policies from."""
+"""The one policy interface (``reset(n)``, ``act(obs)``, ``keep(mask)``), the opt-in command-feedback loop around a
+student, and the picklable factories the runner's workers build policies from. The teacher behind the interface,
+:class:`ntp_lite.teacher.TeacherPolicy`, lives with the teacher (the rollouts label with it) and is re-exported here."""
 
 from __future__ import annotations
 
