@@ -238,8 +238,9 @@ def steps(row: Row, preset: str) -> list:
 
     ecfg = for_preset(evaluate.EvalConfig, preset)
     data = data_steps(row, preset)
+    # a training stopped mid-way (a killed study, a session's end) goes on from its last checkpoint, to the same weights
     train = Step("train", "train", train_config(row, preset),
-                 {"data": [Result(d.key, "dataset") for d in data], "progress": False}, seed=row.seed)
+                 {"data": [Result(d.key, "dataset") for d in data], "progress": False, "resume": True}, seed=row.seed)
     if not row.loop:
         return [*data, heldout_step(preset), train,
                 *(Step(sc, "evaluate", ecfg, {"policy": Result("train", "checkpoint"), "scenario": sc})

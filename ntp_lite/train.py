@@ -365,7 +365,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     _check_dims(datasets, mcfg)
     run_hash = config_hash(cfg, data_id(datasets))
     metrics_path = workdir / "metrics.json"
-    if not resume and stop_after is None and metrics_path.is_file():
+    if stop_after is None and metrics_path.is_file():  # a finished run is reused, resumed or not
         done = json.loads(metrics_path.read_text())
         if done.get("config_hash") == run_hash and done.get("complete"):
             done.pop("config_hash")

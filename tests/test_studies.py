@@ -211,3 +211,27 @@ def test_every_row_is_scored_on_the_same_heldout_episodes(tmp_path, monkeypatch)
     assert studies.correlation(pts)["models"] == 4
     other = [{**pts[0], "heldout_set": "elsewhere"}, {**pts[1], "heldout_prediction_error": None}, *pts[2:]]
     assert studies.correlation(other)["models"] == 2
+
+
+def test_a_rows_training_stopped_mid_way_goes_on_to_the_same_weights(tmp_path, monkeypatch):
+    from safetensors.torch import load_file
+
+    from ntp_lite import pipeline, train
+
+    monkeypatch.setenv("NTP_LITE_TINY", "1")
+    row = studies.rows("seeds")[0]
+    step = {s.key: s for s in studies.steps(row, "tiny")}
+    data = pipeline.run([step["teacher"]], tmp_path, seed=0)["teacher"]["dataset"]
+    cfg = step["train"].cfg
+    half = train.run(cfg, tmp_path, seed=row.seed, data=[data], stop_after=cfg.steps // 2, progress=False)
+    assert not half.get("complete")
+    started = []
+    load = train.load_train_state
+    monkeypatch.setattr(train, "load_train_state", lambda *a: started.append(load(*a)) or started[-1])
+    went_on = studies.run_row(row, "tiny", 0, tmp_path)
+    assert started == [cfg.steps // 2]  # it went on from the stop, not from step 0
+    fresh = studies.run_row(row, "tiny", 0, tmp_path / "fresh")
+    assert started[-1] == 0
+    a, b = load_file(went_on["checkpoint"]), load_file(fresh["checkpoint"])
+    assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
+    assert went_on["protocol_tracking_error_mean"] == fresh["protocol_tracking_error_mean"]
