@@ -33,9 +33,9 @@ student walks) with one thing changed, so that a difference is one lever's on th
 * ``correlation``: every model of the others (rows that resolve to the same model count once), tracking error vs
   held-out prediction error, Pearson r with a bootstrap 95 % CI over the models (paper: r = 0.87 over 14 models;
   the action-only model has no state prediction, hence no prediction error, as in the paper). The prediction error
-  is the run's final weights', on teacher episodes no row trained on, the same for every row (:data:`HELDOUT_SEED`:
-  each run's own ``val_prediction_error`` is on the episodes its training seed held out, which differ by seed); a
-  row in the loop tracks with the weights selection chose among its last ones.
+  is that of the weights the row tracks with (in the loop, the ones selection chose among its last ones), on teacher
+  episodes no row trained on, the same for every row (:data:`HELDOUT_SEED`: each run's own ``val_prediction_error``,
+  its final weights' on the episodes its training seed held out, differs by seed in episodes and units).
 """
 
 from __future__ import annotations
