@@ -241,10 +241,14 @@ def split_prediction(pred: torch.Tensor, cfg: ModelConfig) -> tuple[torch.Tensor
     return pred[:, 1::2, :m], pred[:, 0::2, m:]
 
 
-def prediction_errors(pred: torch.Tensor, batch: Batch, cfg: ModelConfig) -> dict[str, torch.Tensor]:
-    """Sums for the paper's prediction error: squared errors and counts per modality over the loss mask."""
+def prediction_errors(pred: torch.Tensor, batch: Batch, cfg: ModelConfig,
+                      scale: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Sums for the paper's prediction error: squared errors and counts per modality over the loss mask.
+    ``scale`` (m+n,): multiplies each feature's squared error (a change of units)."""
     m = cfg.obs_dim
     sq = masked_sq(pred, batch.targets, batch.loss_mask)
+    if scale is not None:
+        sq = sq * scale
     mask = batch.loss_mask
     return {"state_sq": sq[..., :m].sum(), "state_n": mask[..., :m].sum(),
             "action_sq": sq[..., m:].sum(), "action_n": mask[..., m:].sum()}

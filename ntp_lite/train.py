@@ -51,7 +51,7 @@ from ntp_lite.config import (
 )
 from ntp_lite.inverse_dynamics import INPUTS_ONLY, InverseDynamics, action_targets
 from ntp_lite.layout import mirror_action, mirror_obs
-from ntp_lite.model import ModelConfig, ModelError, NTPTransformer, masked_sq
+from ntp_lite.model import ModelConfig, ModelError, NTPTransformer
 from ntp_lite.tokens import Batch, EpisodeWindows, Normalizer, prediction_errors
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -285,16 +285,17 @@ def data_id(datasets) -> list:
 
 # --- evaluation -----------------------------------------------------------------------------------------------
 @torch.no_grad()
-def validation_error(model: NTPTransformer, windows: EpisodeWindows, idx: np.ndarray, device, batch_size: int = 512
-             ) -> dict[str, float | None]:
-    """The paper's prediction error on windows ``idx``: state MSE + action MSE (normalised units)."""
+def validation_error(model: NTPTransformer, windows: EpisodeWindows, idx: np.ndarray, device, batch_size: int = 512,
+                     scale: torch.Tensor | None = None) -> dict[str, float | None]:
+    """The paper's prediction error on windows ``idx``: state MSE + action MSE (normalised units; ``scale``: see
+    :func:`ntp_lite.tokens.prediction_errors`)."""
     was_training = model.training
     model.eval()
     tot = {"state_sq": 0.0, "state_n": 0.0, "action_sq": 0.0, "action_n": 0.0}
     for lo in range(0, len(idx), batch_size):
         b = windows.batch(idx[lo:lo + batch_size]).to(device)
         pred, _ = model(*b.inputs())
-        for k, v in prediction_errors(pred, b, model.cfg).items():
+        for k, v in prediction_errors(pred, b, model.cfg, scale).items():
             tot[k] += float(v)
     model.train(was_training)
     state = tot["state_sq"] / tot["state_n"] if tot["state_n"] else None
@@ -630,18 +631,8 @@ def heldout_error(checkpoint: str | Path, datasets, max_windows: int = 2048) -> 
     idx = np.arange(len(windows))
     if len(idx) > max_windows:
         idx = np.sort(np.random.default_rng(0).choice(idx, max_windows, replace=False))
-    model.eval()
-    m, tot = model.cfg.obs_dim, np.zeros(4)
-    for lo in range(0, len(idx), 512):
-        b = windows.batch(idx[lo:lo + 512])
-        pred, _ = model(*b.inputs())
-        sq, mask = masked_sq(pred, b.targets, b.loss_mask) * scale, b.loss_mask
-        tot += [float(sq[..., :m].sum()), float(mask[..., :m].sum()), float(sq[..., m:].sum()),
-                float(mask[..., m:].sum())]
-    state = tot[0] / tot[1] if tot[1] else None
-    action = tot[2] / tot[3] if tot[3] else None
-    both = state + action if state is not None and action is not None else None
-    return {"heldout_prediction_error": both, "heldout_state_error": state, "heldout_action_error": action}
+    err = validation_error(model, windows, idx, torch.device("cpu"), scale=scale)
+    return {k.replace("val_", "heldout_"): v for k, v in err.items()}
 
 
 def check_data_fits(checkpoint: str | Path, datasets) -> None:
