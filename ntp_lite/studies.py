@@ -128,6 +128,10 @@ PAPER_FINDINGS = (
     ("ablations", "action-only loss", "baseline", 1, "action-only 0.335 m vs state-action 0.305 m: worse"),
     ("action_free", "complete + observation-only", "complete only", -1,
      "with the observation-only trajectories better, and walking backward unseen in actions"),
+    # the scaling figure's three panels, each read at its ends (the paper gives curves, not a table)
+    ("scaling", "data ×2", "data ×0.25", -1, "more trajectories, lower tracking error"),
+    ("scaling", "context 48", "context 16", -1, "context 48 better than 16 (larger context windows, better policies)"),
+    ("scaling", "model large", "model small", -1, "8M better than 1M parameters (error falls monotonically with size)"),
 )
 #: The teacher episodes every row's model is scored on for the correlation (the preset's teacher rollouts at this
 #: data seed, never trained on: each run holds out other episodes for its own ``val_prediction_error``, by seed)

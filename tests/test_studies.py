@@ -161,6 +161,12 @@ def test_the_table_leaves_a_withdrawn_measurement_out_of_a_rows_mean():
     assert df.loc["b", "command_falls"] is None or np.isnan(df.loc["b", "command_falls"])
 
 
+def test_every_paper_finding_names_rows_of_its_study():
+    for study, row, ref, direction, _ in studies.PAPER_FINDINGS:
+        names = {r.name for r in studies.rows(study)}
+        assert {row, ref} <= names and direction in (-1, 0, 1), (study, row, ref)
+
+
 def test_a_finding_counts_only_where_the_seeds_do_not_overlap():
     def row(name, seed, err):
         return {"row": name, "training_seed": seed, "protocol_tracking_error_mean": err, "protocol_falls": 0,
@@ -184,7 +190,12 @@ def test_a_finding_counts_only_where_the_seeds_do_not_overlap():
     unmeasured = base[:1] + [{**r, "protocol_tracking_error_mean": None} for r in base[1:]]
     assert studies.findings({"study": "ablations", "rows": unmeasured + worse}).set_index("row").loc[
         "action-only loss", "verdict"] == "not measured"
-    assert studies.findings({"study": "scaling", "rows": base}).empty  # no finding of the paper's in it
+    assert studies.findings({"study": "seeds", "rows": base}).empty  # no finding of the paper's in it
+    bigger = [row("model large", s, e) for s, e in enumerate((0.20, 0.21, 0.22))]
+    smaller = [row("model small", s, e) for s, e in enumerate((0.25, 0.27, 0.29))]
+    f = studies.findings({"study": "scaling", "rows": base + bigger + smaller}).set_index("row")
+    assert f.loc["model large", "verdict"] == "reproduced" and f.loc["model large", "kit"] == "better"
+    assert f.loc["data ×2", "verdict"] == f.loc["context 48", "verdict"] == "not measured"  # rows not run
     close = [row("action-only loss", s, e) for s, e in enumerate((0.28, 0.33, 0.31))]  # overlaps baseline's 0.29
     assert studies.findings({"study": "ablations", "rows": base + close}).set_index("row").loc[
         "action-only loss", "verdict"] == "within noise"
