@@ -119,6 +119,9 @@ PAPER_ABLATIONS = {"baseline": "concat 0.310 / 0.88 · joint 0.310 / 0.88 · sta
                    "separate tokens": "separate 0.299 / 0.98 · aligned 0.299 / 0.98",
                    "non-aligned prediction": "0.338 / 1.05", "staged training": "0.311 / —",
                    "action-only loss": "0.335 / —", "binned predictions": "not tried (named as an alternative)"}
+#: The same tables' tracking errors [m] as numbers, for figures (the baseline's: its concat and joint tables' 0.310)
+PAPER_TRACKING = {"baseline": 0.310, "separate tokens": 0.299, "non-aligned prediction": 0.338,
+                  "staged training": 0.311, "action-only loss": 0.335}
 #: The paper's findings, each a comparison of one row with its reference row: (study, row, reference, what the paper
 #: found for the row against the reference — +1 worse (higher tracking error), -1 better, 0 level —, its numbers).
 PAPER_FINDINGS = (
