@@ -19,7 +19,9 @@ Rows, as in the paper (§Experiments), each on the kit's recipe (``reproduce.STU
 weights chosen by closed-loop selection and every scenario evaluated inside the command-feedback loop, as the shipped
 student walks) with one thing changed, so that a difference is one lever's on the student the kit ships:
 
-* ``ablations``: concatenated vs separate tokens; aligned vs non-aligned prediction; joint vs staged training;
+* ``ablations``: concatenated vs separate tokens; aligned vs non-aligned prediction; joint vs staged training on
+  the teacher's episodes (pre-trained on their observations for half the steps, then fine-tuned with actions; the
+  paper's own joint-vs-staged comparison is on data with and without actions, ``action_free``'s pair);
   state-action vs action-only loss; continuous vs discretised (binned) predictions with a cross-entropy loss, which
   the paper names and does not try (each against ``baseline``: concat, aligned, joint, state-action, regression);
 * ``scaling``: training trajectories (¼, ½, 1 and 2 × the preset's teacher episodes), context 16 / 32 / 48, model
@@ -117,20 +119,24 @@ STUDIES = (*_rows(), "correlation")
 #: Its aligned-vs-non-aligned table uses separate tokens, so "separate tokens" is also the aligned row.
 PAPER_ABLATIONS = {"baseline": "concat 0.310 / 0.88 · joint 0.310 / 0.88 · state-action 0.305 / 0.97",
                    "separate tokens": "separate 0.299 / 0.98 · aligned 0.299 / 0.98",
-                   "non-aligned prediction": "0.338 / 1.05", "staged training": "0.311 / —",
+                   "non-aligned prediction": "0.338 / 1.05",
+                   "staged training": "— (the paper's 0.311 is on data with and without actions: study action_free)",
                    "action-only loss": "0.335 / —", "binned predictions": "not tried (named as an alternative)"}
 #: The same tables' tracking errors [m] as numbers, for figures (the baseline's: its concat and joint tables' 0.310)
 PAPER_TRACKING = {"baseline": 0.310, "separate tokens": 0.299, "non-aligned prediction": 0.338,
-                  "staged training": 0.311, "action-only loss": 0.335}
+                  "action-only loss": 0.335}
 #: The paper's findings, each a comparison of one row with its reference row: (study, row, reference, what the paper
 #: found for the row against the reference — +1 worse (higher tracking error), -1 better, 0 level —, its numbers).
 PAPER_FINDINGS = (
     ("ablations", "separate tokens", "baseline", 0, "separate 0.299 m vs concat 0.310 m: about level"),
     ("ablations", "non-aligned prediction", "separate tokens", 1, "non-aligned 0.338 m vs aligned 0.299 m: worse"),
-    ("ablations", "staged training", "baseline", 0, "staged 0.311 m vs joint 0.310 m: level"),
     ("ablations", "action-only loss", "baseline", 1, "action-only 0.335 m vs state-action 0.305 m: worse"),
     ("action_free", "complete + observation-only", "complete only", -1,
      "with the observation-only trajectories better, and walking backward unseen in actions"),
+    # the paper's joint-vs-staged table is on data with and without actions: this study's pair, not the ablations'
+    # "staged training", which pre-trains on the teacher's own episodes (the kit's question, no paper number)
+    ("action_free", "complete + observation-only, staged", "complete + observation-only", 0,
+     "staged 0.311 m vs joint 0.310 m on data with and without actions: level"),
     # the scaling figure's three panels, each read at its ends (the paper gives curves, not a table)
     ("scaling", "data ×2", "data ×0.25", -1, "more trajectories, lower tracking error"),
     ("scaling", "context 48", "context 16", -1, "context 48 better than 16 (larger context windows, better policies)"),

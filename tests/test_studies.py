@@ -175,12 +175,11 @@ def test_a_finding_counts_only_where_the_seeds_do_not_overlap():
     base = [row("baseline", s, e) for s, e in enumerate((0.25, 0.27, 0.29))]
     worse = [row("action-only loss", s, e) for s, e in enumerate((0.30, 0.33, 0.31))]  # every seed above baseline's
     overlapping = [row("separate tokens", s, e) for s, e in enumerate((0.24, 0.30, 0.26))]
-    two_seeds = [row("staged training", 0, 0.5), row("staged training", 1, 0.6)]
+    two_seeds = [row("non-aligned prediction", 0, 0.5), row("non-aligned prediction", 1, 0.6)]
     f = studies.findings({"study": "ablations", "rows": base + worse + overlapping + two_seeds}).set_index("row")
     assert f.loc["action-only loss", "verdict"] == "reproduced" and f.loc["action-only loss", "kit"] == "worse"
     assert f.loc["separate tokens", "verdict"] == "reproduced"  # the paper found them level, and so do the seeds
-    assert f.loc["non-aligned prediction", "verdict"] == "not measured"  # its row did not run
-    assert f.loc["staged training", "verdict"] == "not measured"  # a lever counts at three seeds or more
+    assert f.loc["non-aligned prediction", "verdict"] == "not measured"  # a lever counts at three seeds or more
     better = [row("action-only loss", s, e) for s, e in enumerate((0.20, 0.21, 0.22))]
     f = studies.findings({"study": "ablations", "rows": base + better}).set_index("row")
     assert f.loc["action-only loss", "verdict"] == "not reproduced" and f.loc["action-only loss", "kit"] == "better"
