@@ -117,12 +117,13 @@ STUDIES = (*_rows(), "correlation")
 
 #: The paper's ablation tables (tracking error [m] / prediction error), beside the row that re-measures each.
 #: Its aligned-vs-non-aligned table uses separate tokens, so "separate tokens" is also the aligned row.
-PAPER_ABLATIONS = {"baseline": "concat 0.310 / 0.88 · joint 0.310 / 0.88 · state-action 0.305 / 0.97",
+PAPER_ABLATIONS = {"baseline": "concat 0.310 / 0.88 · state-action 0.305 / 0.97",
                    "separate tokens": "separate 0.299 / 0.98 · aligned 0.299 / 0.98",
                    "non-aligned prediction": "0.338 / 1.05",
                    "staged training": "— (the paper's 0.311 is on data with and without actions: study action_free)",
                    "action-only loss": "0.335 / —", "binned predictions": "not tried (named as an alternative)"}
-#: The same tables' tracking errors [m] as numbers, for figures (the baseline's: its concat and joint tables' 0.310)
+#: The same tables' tracking errors [m] as numbers, for figures (the baseline's: its concat table's 0.310; its
+#: state-action vs action-only table has 0.305 for the same model)
 PAPER_TRACKING = {"baseline": 0.310, "separate tokens": 0.299, "non-aligned prediction": 0.338,
                   "action-only loss": 0.335}
 #: The paper's findings, each a comparison of one row with its reference row: (study, row, reference, what the paper

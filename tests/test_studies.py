@@ -161,10 +161,12 @@ def test_the_table_leaves_a_withdrawn_measurement_out_of_a_rows_mean():
     assert df.loc["b", "command_falls"] is None or np.isnan(df.loc["b", "command_falls"])
 
 
-def test_every_paper_finding_names_rows_of_its_study():
+def test_every_paper_finding_and_number_names_rows_of_its_study():
     for study, row, ref, direction, _ in studies.PAPER_FINDINGS:
         names = {r.name for r in studies.rows(study)}
         assert {row, ref} <= names and direction in (-1, 0, 1), (study, row, ref)
+    ablations = {r.name for r in studies.rows("ablations")}
+    assert set(studies.PAPER_TRACKING) <= ablations and set(studies.PAPER_ABLATIONS) <= ablations
 
 
 def test_a_finding_counts_only_where_the_seeds_do_not_overlap():
