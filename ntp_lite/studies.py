@@ -505,6 +505,24 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     return summary
 
 
+def shipped_summary(study: str, preset: str = "default", seed: int = 0,
+                    seeds: tuple[int, ...] = (0, 1, 2), path: str | Path | None = None) -> dict:
+    """What :func:`run` would return for ``study`` at ``seeds`` from the shipped rows alone, training nothing: each
+    (row, seed) whose config hash is among the current shipped rows (a row made under another study's name counts,
+    e.g. the ablations' baseline as the scaling study's "data ×1"), and under ``missing`` the ones not shipped
+    (``path``: another shipped file)."""
+    current = {r["config_hash"]: r for r in shipped_rows(path)}
+    rows, missing = [], []
+    for r in plan(study, seeds):
+        h = row_hash(r, preset, seed)
+        if h in current:
+            rows.append({**current[h], "row": r.name, "source": "shipped"})
+        else:
+            missing.append({"row": r.name, "training_seed": r.seed})
+    return {"study": study, "preset": preset, "seed": seed, "rows": rows, "missing": missing,
+            "complete": not missing}
+
+
 def by_row(results: list[dict]) -> list[dict]:
     """One entry per row name over its training seeds: the seeds, the protocol tracking error's mean, min and max,
     the falls at each seed and the means of each run's own validation error and of the common held-out error (the

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -247,3 +248,30 @@ def test_a_rows_training_stopped_mid_way_goes_on_to_the_same_weights(tmp_path, m
     a, b = load_file(went_on["checkpoint"]), load_file(fresh["checkpoint"])
     assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
     assert went_on["protocol_tracking_error_mean"] == fresh["protocol_tracking_error_mean"]
+
+
+def test_the_cost_benchmark_times_every_row_whose_model_or_batch_differs_from_the_baseline():
+    from ntp_lite.benchmarks.study_cost import _configs
+
+    timed, same = _configs("default")
+    assert list(timed)[0] == "baseline"
+    assert {"separate tokens", "non-aligned prediction", "binned predictions", "context 16", "context 48",
+            "model small", "model large"} <= set(timed)
+    # rows that resolve to the baseline's model and batch train at its speed by construction, listed, not timed
+    assert {"scaling: data ×2", "scaling: context 32", "scaling: model medium", "ablations: staged training",
+            "action_free: complete + observation-only"} <= set(same)
+    assert not {"context 32", "model medium", "data ×2"} & set(timed)
+
+
+def test_a_shipped_summary_finds_a_row_by_its_config_hash_under_any_study_and_trains_nothing(tmp_path):
+    base = dataclasses.replace(studies.BASELINE, seed=1)
+    path = tmp_path / "rows.jsonl"
+    path.write_text(json.dumps({"study": "ablations", "row": "baseline", "training_seed": 1, "preset": "tiny",
+                                "config_hash": studies.row_hash(base, "tiny", 0),
+                                "protocol_tracking_error_mean": 0.25}) + "\n")
+    s = studies.shipped_summary("scaling", "tiny", seeds=(0, 1), path=path)
+    found = [(r["row"], r["training_seed"], r["source"]) for r in s["rows"]]
+    assert ("data ×1", 1, "shipped") in found and {seed for _, seed, _ in found} == {1}
+    assert all(r["protocol_tracking_error_mean"] == 0.25 for r in s["rows"])  # the baseline's, whatever the name
+    assert {"row": "data ×1", "training_seed": 0} in s["missing"] and not s["complete"]
+    assert len(s["missing"]) + len(found) == len(studies.plan("scaling", (0, 1)))
