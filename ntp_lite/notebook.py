@@ -125,3 +125,34 @@ def token_diagram(cfg: ModelConfig, steps: int = 3, ax=None):
     ax.set_title(f"{cfg.token_layout}, {cfg.alignment}: ā_t = a_(t-1); [M] replaces ā_t where it is missing")
     ax.axis("off")
     return ax
+
+
+#: the paper's three scaling axes (notebook 07): the row-name prefix of each and its x-axis label
+SCALING_PANELS = {"data": ("data ×", "teacher episodes (× the preset's)"), "context": ("context ", "context K [steps]"),
+                  "model": ("model ", "parameters")}
+
+
+def scaling_figure(rows: list[dict], title: str):
+    """The scaling study's rows as the paper's three panels (notebook 07): each training seed a dot with its 95 % CI,
+    the mean over seeds a line; rows without a tracking error are left out. Returns the figure."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = [r for r in rows if r.get("protocol_tracking_error_mean") is not None]
+    x_of = {"data": lambda r: r["data_scale"], "context": lambda r: int(r["row"].split()[-1]),
+            "model": lambda r: r["n_params"]}
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), sharey=True)
+    for ax, (name, (prefix, xlabel)) in zip(axes, SCALING_PANELS.items(), strict=True):
+        pts = [r for r in rows if r["row"].startswith(prefix)]
+        for r in pts:
+            err, (lo, hi) = r["protocol_tracking_error_mean"], r["protocol_tracking_error_ci95"]
+            ax.errorbar([x_of[name](r)], [err], yerr=[[err - lo], [hi - err]], fmt="k.", capsize=2, alpha=0.6)
+        xs = sorted({x_of[name](r) for r in pts})
+        means = [np.mean([r["protocol_tracking_error_mean"] for r in pts if x_of[name](r) == x]) for x in xs]
+        ax.plot(xs, means, "-o", ms=4, label="mean over training seeds")
+        ax.set(xlabel=xlabel, title=name, xscale="linear" if name == "context" else "log")
+    axes[0].set(ylabel="protocol tracking error [m]")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return fig

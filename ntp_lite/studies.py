@@ -454,15 +454,17 @@ def _map(fn, calls: list[tuple], executor: str, folder: Path, partition: str | N
 
 def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0, jobs: int = 1,
         limit: int | None = None, seeds: tuple[int, ...] | None = None, names: tuple[str, ...] | None = None,
-        executor: str = "local", partition: str | None = None, use_shipped: bool = True,
+        executor: str = "local", partition: str | None = None, use_shipped: bool = True, train: bool = True,
         timeout_min: int = 240) -> dict:
     """Run ``study`` (or ``all``) under ``out``; writes ``out/studies/<study>.json`` and returns its rows.
 
     ``seeds``: the training seeds every row runs at (None: each row's own). ``names``: only those rows (not with
     ``all``; written to ``<study>.rows.json``, ``complete`` saying whether they are the whole study). ``limit``: only
     the first ``limit`` (row, seed) runs (a deliberate stop, to resume later). ``use_shipped``: a run whose config
-    hash is among the shipped rows is taken from there, not rerun. ``executor``: ``local`` runs the rows here one
-    after another (each stage with ``jobs`` workers); ``submitit-local`` and ``slurm`` submit them as jobs
+    hash is among the shipped rows is taken from there, not rerun (a row shipped under another study's name counts:
+    the ablations' baseline is also the scaling study's "data ×1"). ``train=False``: read the shipped rows only, in
+    seconds, writing nothing; the rows not shipped are listed under ``missing``. ``executor``: ``local`` runs the
+    rows here one after another (each stage with ``jobs`` workers); ``submitit-local`` and ``slurm`` submit them as jobs
     (``partition``: the Slurm partition), the datasets first, so that no two jobs build the same one; the numbers are
     the same either way."""
     preset = preset_name(preset)
@@ -471,16 +473,23 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
         raise ConfigError(f"--executor: {executor!r}; expected one of {EXECUTORS}")
     if executor == "slurm" and not partition:
         raise ConfigError("--partition: the Slurm partition is needed with --executor slurm")
+    if not (train or use_shipped):
+        raise ConfigError("--shipped-only with --rerun: nothing would be read or run")
     if study == "all" and names is not None:
         raise ConfigError("--row: names a row of one study; run a study by name with it, not 'all'")
     if study == "all":
         return {s: run(s, out, preset=preset, seed=seed, jobs=jobs, seeds=seeds, executor=executor,
-                       partition=partition, use_shipped=use_shipped, timeout_min=timeout_min) for s in STUDIES}
+                       partition=partition, use_shipped=use_shipped, train=train, timeout_min=timeout_min)
+                for s in STUDIES}
     t0 = time.perf_counter()
     todo = plan(study, seeds, names)[:limit]
     hashes = [row_hash(r, preset, seed) for r in todo]
     shipped = {r["config_hash"]: r for r in shipped_rows()} if use_shipped else {}
     runs = {h: r for h, r in zip(hashes, todo, strict=True) if h not in shipped}  # one run per distinct config
+    missing = [{"row": r.name, "training_seed": r.seed} for h, r in zip(hashes, todo, strict=True)
+               if h in runs] if not train else []
+    if not train:
+        runs = {}
     if executor != "local" and runs:  # every distinct dataset first, each by one job (the held-out set by one more)
         need = {config_hash(data_configs(x, preset)): x for x in runs.values()}
         _map(heldout, [(preset, out, jobs)], executor, out / "studies" / "jobs", partition, timeout_min)
@@ -491,36 +500,21 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     made = {h: {**res, "config_hash": h, "study": study, "preset": preset, "seed": seed, "source": "run",
                 **provenance()} for h, res in zip(runs, done, strict=True)}
     results = [{**(made[h] if h in made else {**shipped[h], "source": "shipped"}), "row": r.name}
-               for h, r in zip(hashes, todo, strict=True)]
+               for h, r in zip(hashes, todo, strict=True) if h in made or h in shipped]
     if study == "correlation":  # rows that resolve to the same model (e.g. "model medium" = baseline) count once
         seen: set[str] = set()
         results = [r for r in results if not (r["checkpoint"] in seen or seen.add(r["checkpoint"]))]
     summary = {"study": study, "preset": preset, "seed": seed, "rows": results, "by_row": by_row(results),
-               "complete": len(todo) == len(plan(study, seeds)), "wall_s": round(time.perf_counter() - t0, 2)}
+               "complete": len(todo) == len(plan(study, seeds)) and not missing, "missing": missing,
+               "wall_s": round(time.perf_counter() - t0, 2)}
     if study == "correlation":
         summary["correlation"] = correlation(results, seed=seed)
+    if not train:
+        return summary
     # a run of some rows only (``names``) does not overwrite the whole study's file
     name = f"{study}.json" if names is None else f"{study}.rows.json"
     atomic_write_text(out / "studies" / name, json.dumps(summary, indent=1, default=str) + "\n")
     return summary
-
-
-def shipped_summary(study: str, preset: str = "default", seed: int = 0,
-                    seeds: tuple[int, ...] = (0, 1, 2), path: str | Path | None = None) -> dict:
-    """What :func:`run` would return for ``study`` at ``seeds`` from the shipped rows alone, training nothing: each
-    (row, seed) whose config hash is among the current shipped rows (a row made under another study's name counts,
-    e.g. the ablations' baseline as the scaling study's "data ×1"), and under ``missing`` the ones not shipped
-    (``path``: another shipped file)."""
-    current = {r["config_hash"]: r for r in shipped_rows(path)}
-    rows, missing = [], []
-    for r in plan(study, seeds):
-        h = row_hash(r, preset, seed)
-        if h in current:
-            rows.append({**current[h], "row": r.name, "source": "shipped"})
-        else:
-            missing.append({"row": r.name, "training_seed": r.seed})
-    return {"study": study, "preset": preset, "seed": seed, "rows": rows, "missing": missing,
-            "complete": not missing}
 
 
 def by_row(results: list[dict]) -> list[dict]:
@@ -619,6 +613,8 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--ship", action="store_true",
                         help="write the finished rows into the package's shipped results (ntp_lite/results)")
     parser.add_argument("--rerun", action="store_true", help="rerun rows that are among the shipped results")
+    parser.add_argument("--shipped-only", action="store_true",
+                        help="train nothing: the shipped rows' table in seconds, the rows not shipped listed")
 
 
 def parse_seeds(text: str | None) -> tuple[int, ...] | None:
@@ -637,7 +633,7 @@ def parse_seeds(text: str | None) -> tuple[int, ...] | None:
 def run_cli(args) -> dict:
     res = run(args.name, args.out, preset=args.preset, seed=args.seed, jobs=args.jobs, seeds=parse_seeds(args.seeds),
               names=None if args.rows is None else tuple(args.rows), executor=args.executor,
-              partition=args.partition, use_shipped=not args.rerun)
+              partition=args.partition, use_shipped=not args.rerun, train=not args.shipped_only)
     studies = res if args.name == "all" else {args.name: res}
     if args.ship:
         for s in studies.values():
@@ -648,7 +644,8 @@ def run_cli(args) -> dict:
                             for r in s["rows"]],
                    **({"correlation": s["correlation"]} if "correlation" in s else {}),
                    "wall_s": s["wall_s"],
-                   "results": str(Path(args.out) / "studies" / (name + (".json" if args.rows is None
-                                                                         else ".rows.json"))),
+                   **({"missing": s["missing"]} if args.shipped_only else
+                      {"results": str(Path(args.out) / "studies" / (name + (".json" if args.rows is None
+                                                                             else ".rows.json")))}),
                    **({"shipped": str(SHIPPED_ROWS)} if args.ship else {})}
             for name, s in studies.items()}

@@ -263,15 +263,21 @@ def test_the_cost_benchmark_times_every_row_whose_model_or_batch_differs_from_th
     assert not {"context 32", "model medium", "data ×2"} & set(timed)
 
 
-def test_a_shipped_summary_finds_a_row_by_its_config_hash_under_any_study_and_trains_nothing(tmp_path):
+def test_a_study_read_from_the_shipped_rows_finds_a_row_by_hash_under_any_study_and_trains_nothing(
+        tmp_path, monkeypatch):
     base = dataclasses.replace(studies.BASELINE, seed=1)
     path = tmp_path / "rows.jsonl"
     path.write_text(json.dumps({"study": "ablations", "row": "baseline", "training_seed": 1, "preset": "tiny",
-                                "config_hash": studies.row_hash(base, "tiny", 0),
+                                "config_hash": studies.row_hash(base, "tiny", 0), "checkpoint": "x",
                                 "protocol_tracking_error_mean": 0.25}) + "\n")
-    s = studies.shipped_summary("scaling", "tiny", seeds=(0, 1), path=path)
+    monkeypatch.setattr(studies, "SHIPPED_ROWS", path)
+    monkeypatch.setattr(studies, "run_row", lambda *a: pytest.fail("trained a row"))
+    s = studies.run("scaling", tmp_path / "out", preset="tiny", seeds=(0, 1), train=False)
     found = [(r["row"], r["training_seed"], r["source"]) for r in s["rows"]]
     assert ("data ×1", 1, "shipped") in found and {seed for _, seed, _ in found} == {1}
     assert all(r["protocol_tracking_error_mean"] == 0.25 for r in s["rows"])  # the baseline's, whatever the name
     assert {"row": "data ×1", "training_seed": 0} in s["missing"] and not s["complete"]
     assert len(s["missing"]) + len(found) == len(studies.plan("scaling", (0, 1)))
+    assert not (tmp_path / "out").exists()  # reading writes nothing
+    with pytest.raises(ConfigError, match="--shipped-only with --rerun"):
+        studies.run("scaling", tmp_path / "out", preset="tiny", train=False, use_shipped=False)
