@@ -138,8 +138,11 @@ def scaling_figure(rows: list[dict], title: str):
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from ntp_lite import studies
+
     rows = [r for r in rows if r.get("protocol_tracking_error_mean") is not None]
-    x_of = {"data": lambda r: r["data_scale"], "context": lambda r: int(r["row"].split()[-1]),
+    defined = {row.name: row for row in studies.rows("scaling")}  # a shipped row may carry another study's config
+    x_of = {"data": lambda r: defined[r["row"]].data_scale, "context": lambda r: defined[r["row"]].model["context"],
             "model": lambda r: r["n_params"]}
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), sharey=True)
     for ax, (name, (prefix, xlabel)) in zip(axes, SCALING_PANELS.items(), strict=True):

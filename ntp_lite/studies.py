@@ -459,14 +459,15 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     """Run ``study`` (or ``all``) under ``out``; writes ``out/studies/<study>.json`` and returns its rows.
 
     ``seeds``: the training seeds every row runs at (None: each row's own). ``names``: only those rows (not with
-    ``all``; written to ``<study>.rows.json``, ``complete`` saying whether they are the whole study). ``limit``: only
-    the first ``limit`` (row, seed) runs (a deliberate stop, to resume later). ``use_shipped``: a run whose config
-    hash is among the shipped rows is taken from there, not rerun (a row shipped under another study's name counts:
-    the ablations' baseline is also the scaling study's "data ×1"). ``train=False``: read the shipped rows only, in
-    seconds, writing nothing; the rows not shipped are listed under ``missing``. ``executor``: ``local`` runs the
-    rows here one after another (each stage with ``jobs`` workers); ``submitit-local`` and ``slurm`` submit them as jobs
-    (``partition``: the Slurm partition), the datasets first, so that no two jobs build the same one; the numbers are
-    the same either way."""
+    ``all``; written to ``<study>.rows.json``; ``complete``: whether they are the whole study, each measured).
+    ``limit``: only the first ``limit`` (row, seed) runs (a deliberate stop, to resume later). ``use_shipped``: a
+    run whose config hash is among the shipped rows is taken from there, not rerun (a row shipped under another
+    study's name counts: the ablations' baseline is also the scaling study's "data ×1"). ``train=False``: read the
+    shipped rows only, in seconds, writing nothing; the (row, seed) runs not shipped are listed under ``missing``
+    with their config hash (rows of one config, e.g. "data ×1" and "context 32", share one). ``executor``:
+    ``local`` runs the rows here one after another (each stage with ``jobs`` workers); ``submitit-local`` and
+    ``slurm`` submit them as jobs (``partition``: the Slurm partition), the datasets first, so that no two jobs
+    build the same one; the numbers are the same either way."""
     preset = preset_name(preset)
     out = Path(out)
     if executor not in EXECUTORS:
@@ -486,7 +487,7 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     hashes = [row_hash(r, preset, seed) for r in todo]
     shipped = {r["config_hash"]: r for r in shipped_rows()} if use_shipped else {}
     runs = {h: r for h, r in zip(hashes, todo, strict=True) if h not in shipped}  # one run per distinct config
-    missing = [{"row": r.name, "training_seed": r.seed} for h, r in zip(hashes, todo, strict=True)
+    missing = [{"row": r.name, "training_seed": r.seed, "config_hash": h} for h, r in zip(hashes, todo, strict=True)
                if h in runs] if not train else []
     if not train:
         runs = {}
@@ -499,8 +500,9 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
                 partition, timeout_min)
     made = {h: {**res, "config_hash": h, "study": study, "preset": preset, "seed": seed, "source": "run",
                 **provenance()} for h, res in zip(runs, done, strict=True)}
-    results = [{**(made[h] if h in made else {**shipped[h], "source": "shipped"}), "row": r.name}
-               for h, r in zip(hashes, todo, strict=True) if h in made or h in shipped]
+    # a row shipped under another study's name is this study's row here (``shipped_as`` keeps where it came from)
+    results = [{**(made[h] if h in made else {**shipped[h], "source": "shipped", "shipped_as": shipped[h]["study"]}),
+                "row": r.name, "study": study} for h, r in zip(hashes, todo, strict=True) if h in made or h in shipped]
     if study == "correlation":  # rows that resolve to the same model (e.g. "model medium" = baseline) count once
         seen: set[str] = set()
         results = [r for r in results if not (r["checkpoint"] in seen or seen.add(r["checkpoint"]))]
@@ -545,10 +547,10 @@ def table(summary: dict):
     its training seeds, with their min and max), the falls at each seed and the prediction error."""
     import pandas as pd
 
-    df = pd.DataFrame(by_row(summary["rows"])).set_index("row")
-    df = df[["training_seeds", "protocol_tracking_error_mean", "protocol_tracking_error_min",
-             "protocol_tracking_error_max", "protocol_falls", "protocol_episodes", "val_prediction_error",
-             "heldout_prediction_error"]]
+    columns = ["training_seeds", "protocol_tracking_error_mean", "protocol_tracking_error_min",
+               "protocol_tracking_error_max", "protocol_falls", "protocol_episodes", "val_prediction_error",
+               "heldout_prediction_error"]
+    df = pd.DataFrame(by_row(summary["rows"]), columns=["row", *columns]).set_index("row")[columns]
     for col in ("command_tracking_error_mean", "command_falls"):  # a withdrawn measurement (None) is left out
         if any(col in r for r in summary["rows"]):
             vals = [[r[col] for r in summary["rows"] if r["row"] == name and r.get(col) is not None]
@@ -631,6 +633,8 @@ def parse_seeds(text: str | None) -> tuple[int, ...] | None:
 
 
 def run_cli(args) -> dict:
+    if args.shipped_only and args.ship:
+        raise ConfigError("--shipped-only with --ship: reading the shipped rows ships nothing new")
     res = run(args.name, args.out, preset=args.preset, seed=args.seed, jobs=args.jobs, seeds=parse_seeds(args.seeds),
               names=None if args.rows is None else tuple(args.rows), executor=args.executor,
               partition=args.partition, use_shipped=not args.rerun, train=not args.shipped_only)

@@ -130,7 +130,8 @@ def test_every_shipped_study_row_is_one_the_code_still_produces():
 def test_study_cli_rejects_bad_seeds_and_executors(tmp_path, capsys):
     for argv, flag in ((["--seeds", "0,x"], "--seeds"), (["--seeds", "-1"], "--seeds"),
                        (["--executor", "ray"], "--executor"), (["--executor", "slurm"], "--partition"),
-                       (["--row", "baseline, seed 7"], "--row")):
+                       (["--row", "baseline, seed 7"], "--row"), (["--shipped-only", "--rerun"], "--rerun"),
+                       (["--shipped-only", "--ship"], "--ship")):
         assert cli.console(["study", "seeds", "--preset", "tiny", "--out", str(tmp_path), *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and flag in err[0], err
@@ -269,6 +270,7 @@ def test_a_study_read_from_the_shipped_rows_finds_a_row_by_hash_under_any_study_
     path = tmp_path / "rows.jsonl"
     path.write_text(json.dumps({"study": "ablations", "row": "baseline", "training_seed": 1, "preset": "tiny",
                                 "config_hash": studies.row_hash(base, "tiny", 0), "checkpoint": "x",
+                                "heldout_prediction_error": 0.09, "heldout_set": studies.heldout_set("tiny"),
                                 "protocol_tracking_error_mean": 0.25}) + "\n")
     monkeypatch.setattr(studies, "SHIPPED_ROWS", path)
     monkeypatch.setattr(studies, "run_row", lambda *a: pytest.fail("trained a row"))
@@ -276,8 +278,13 @@ def test_a_study_read_from_the_shipped_rows_finds_a_row_by_hash_under_any_study_
     found = [(r["row"], r["training_seed"], r["source"]) for r in s["rows"]]
     assert ("data ×1", 1, "shipped") in found and {seed for _, seed, _ in found} == {1}
     assert all(r["protocol_tracking_error_mean"] == 0.25 for r in s["rows"])  # the baseline's, whatever the name
-    assert {"row": "data ×1", "training_seed": 0} in s["missing"] and not s["complete"]
+    assert ("data ×1", 0) in {(m["row"], m["training_seed"]) for m in s["missing"]} and not s["complete"]
     assert len(s["missing"]) + len(found) == len(studies.plan("scaling", (0, 1)))
+    every = studies.run("all", tmp_path / "out", preset="tiny", seeds=(0, 1), train=False)
+    assert set(every) == set(studies.STUDIES)
+    assert [(r["row"], r["study"], r["shipped_as"]) for r in every["ablations"]["rows"]] == [
+        ("baseline", "ablations", "ablations")]
+    assert every["correlation"]["correlation"]["models"] == 1
     assert not (tmp_path / "out").exists()  # reading writes nothing
     with pytest.raises(ConfigError, match="--shipped-only with --rerun"):
         studies.run("scaling", tmp_path / "out", preset="tiny", train=False, use_shipped=False)

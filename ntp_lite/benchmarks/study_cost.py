@@ -6,12 +6,13 @@ the policy's step does not). Absolute times on a shared 2-core machine move with
 same run do not. So for every distinct (model, training) config among the rows of the ``ablations``, ``scaling``
 and ``action_free`` studies, this times (a) ``train_step`` on batches the kit's data pipeline builds (the row's
 batch size, its context, its token layout and head; two threads, as training runs) and (b) the KV-cached policy's
-step at the evaluator's batch (35 envs, one thread, as each evaluation worker runs), each row beside the baseline
-round by round, and prints each one's ratio to the baseline: best timing over rounds against best (a shared
-machine only ever slows a timing down). A row's training-time estimate is its training ratio times the baseline's
-training time on the same machine (``samples_per_second`` in a run's ``metrics.json``). Rows that share the
-baseline's model and batch (staged training, the action-only loss, the data scales, the action-free rows) train at
-its speed by construction and are listed as such, not timed. It asserts nothing.
+step at the evaluator's batch (35 envs, one thread, as each evaluation worker runs), every config once a round (the
+order reversed every other round), and prints each one's ratio to the baseline: its best timing over the rounds
+against the baseline's best (a shared machine only ever slows a timing down). A row's training-time estimate is
+its training ratio times the baseline's training time on the same machine (``samples_per_second`` in a run's
+``metrics.json``). Rows that share the baseline's model and batch (staged training, the data scales, the
+action-free rows) train at its speed by construction and are listed as such, not timed; a row whose model differs
+only in its loss (action-only) is timed. It asserts nothing.
 
     .venv/bin/python -m ntp_lite.benchmarks.study_cost [--steps 6] [--act-steps 60] [--rounds 3]
 """
@@ -37,7 +38,7 @@ STUDIES = ("ablations", "scaling", "action_free")
 EVAL_BATCH = 35  # envs the evaluator steps together in one worker
 
 
-def _configs(preset: str) -> dict[str, tuple]:
+def _configs(preset: str) -> tuple[dict, list[str]]:
     """{row name: its TrainConfig} for the rows whose model or batch differs from the baseline's, the baseline
     first; the others (same model and batch) are listed under ``same_as_baseline``."""
     base = studies.train_config(studies.BASELINE, preset)
@@ -90,19 +91,17 @@ def run(preset: str = "default", steps: int = 6, act_steps: int = 60, rounds: in
     def act_time(name):
         return _act_seconds(built[name][4], obs, act_steps)
 
-    others = [n for n in built if n != "baseline"]
     train_t = {n: [] for n in built}
     act_t = {n: [] for n in built}
-    for k in range(rounds):  # each row beside the baseline (ABBA order), so a busy machine slows both alike
+    for k in range(rounds):  # every config once a round, the order reversed every other round
+        order = list(built) if k % 2 == 0 else list(built)[::-1]
         torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))  # as training runs
-        for name in others:
-            for n in ("baseline", name) if k % 2 == 0 else (name, "baseline"):
-                train_t[n].append(train_time(n))
+        for n in order:
+            train_t[n].append(train_time(n))
         torch.set_num_threads(1)  # as each evaluation worker runs
-        for name in others:
-            for n in ("baseline", name) if k % 2 == 0 else (name, "baseline"):
-                act_t[n].append(act_time(n))
-    # the best timing of each (a machine shared with other jobs only ever slows a timing down)
+        for n in order:
+            act_t[n].append(act_time(n))
+    # the best of each config's ``rounds`` timings (a machine shared with other jobs only ever slows one down)
     best_train, best_act = min(train_t["baseline"]), min(act_t["baseline"])
     rows = {}
     for name in built:
