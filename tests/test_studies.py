@@ -252,9 +252,9 @@ def test_a_rows_training_stopped_mid_way_goes_on_to_the_same_weights(tmp_path, m
 
 
 def test_the_cost_benchmark_times_every_row_whose_model_or_batch_differs_from_the_baseline():
-    from ntp_lite.benchmarks.study_cost import _configs
+    from ntp_lite.benchmarks.study_cost import timed_configs
 
-    timed, same = _configs("default")
+    timed, same = timed_configs("default")
     assert list(timed)[0] == "baseline"
     assert {"separate tokens", "non-aligned prediction", "binned predictions", "context 16", "context 48",
             "model small", "model large"} <= set(timed)

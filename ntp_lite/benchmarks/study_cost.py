@@ -38,7 +38,7 @@ STUDIES = ("ablations", "scaling", "action_free")
 EVAL_BATCH = 35  # envs the evaluator steps together in one worker
 
 
-def _configs(preset: str) -> tuple[dict, list[str]]:
+def timed_configs(preset: str) -> tuple[dict, list[str]]:
     """{row name: its TrainConfig} for the rows whose model or batch differs from the baseline's, the baseline
     first; the others (same model and batch) are listed under ``same_as_baseline``."""
     base = studies.train_config(studies.BASELINE, preset)
@@ -72,7 +72,7 @@ def _act_seconds(policy: StudentPolicy, obs: np.ndarray, steps: int) -> float:
 
 
 def run(preset: str = "default", steps: int = 6, act_steps: int = 60, rounds: int = 3) -> dict:
-    cfgs, same = _configs(preset)
+    cfgs, same = timed_configs(preset)
     eps = toy_gait_episodes(24, 200, seed=0) + toy_gait_episodes(8, 200, seed=1, with_actions=False)
     norm = Normalizer.from_episodes(eps)
     obs = np.stack([toy_gait_episodes(1, 120, seed=2)[0].obs] * EVAL_BATCH, 1)  # (T, B, 49)
