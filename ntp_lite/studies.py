@@ -487,9 +487,10 @@ def run(study: str, out: str | Path, *, preset: str | None = None, seed: int = 0
     hashes = [row_hash(r, preset, seed) for r in todo]
     shipped = {r["config_hash"]: r for r in shipped_rows()} if use_shipped else {}
     runs = {h: r for h, r in zip(hashes, todo, strict=True) if h not in shipped}  # one run per distinct config
-    missing = [{"row": r.name, "training_seed": r.seed, "config_hash": h} for h, r in zip(hashes, todo, strict=True)
-               if h in runs] if not train else []
-    if not train:
+    missing = []
+    if not train:  # read only: every (row, seed) not shipped is listed, none is run
+        missing = [{"row": r.name, "training_seed": r.seed, "config_hash": h}
+                   for h, r in zip(hashes, todo, strict=True) if h in runs]
         runs = {}
     if executor != "local" and runs:  # every distinct dataset first, each by one job (the held-out set by one more)
         need = {config_hash(data_configs(x, preset)): x for x in runs.values()}
