@@ -43,11 +43,12 @@ demo: $(STAMP)
 media: $(STAMP)
 	$(PY) -m ntp_lite demo --video notebooks/media/walk.gif
 
-## every notebook executed and rendered to HTML with its outputs under runs/book/ (BOOK_TINY=0: default preset);
-## the math is MathML, so the pages read offline
+## every notebook executed and rendered to HTML with its outputs under runs/book/ (BOOK_TINY=0: default preset;
+## BOOK_OUT=docs/book: the book the repository keeps); the math is MathML, so the pages read offline
 BOOK_TINY ?= 1
+BOOK_OUT ?= runs/book
 book: $(STAMP)
-	NTP_LITE_TINY=$(BOOK_TINY) $(PY) -m ntp_lite.book --out runs/book notebooks/0*.ipynb
+	NTP_LITE_TINY=$(BOOK_TINY) $(PY) -m ntp_lite.book --out $(BOOK_OUT) notebooks/0*.ipynb
 
 clean:
 	rm -rf runs .pytest_cache

@@ -3,7 +3,10 @@
 Rule: each notebook is executed and exported to HTML with its outputs; the math of its markdown cells (``$…$`` and
 ``$$…$$``, outside code) is turned into MathML by ``latex2mathml`` first, which every current browser draws
 natively, and the page carries no MathJax script. Why: nbconvert's pages load MathJax from a CDN, so offline they
-show raw ``$…$``. ``make book`` (tiny preset) and ``make book BOOK_TINY=0`` (default preset) call it.
+show raw ``$…$``. Beside the pages: ``index.html`` (the contents, each page's title and build time) and
+``book.json`` (the preset, commit, machine and seconds per page), so a kept book says what made it. ``make book``
+(tiny preset, ``runs/book``) and ``make book BOOK_TINY=0 BOOK_OUT=docs/book`` (the default preset's book the
+repository keeps) call it.
 
     .venv/bin/python -m ntp_lite.book --out runs/book notebooks/0*.ipynb
 """
@@ -11,13 +14,15 @@ show raw ``$…$``. ``make book`` (tiny preset) and ``make book BOOK_TINY=0`` (d
 from __future__ import annotations
 
 import argparse
+import html
 import json
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
-from ntp_lite.config import ConfigError, atomic_write_text
+from ntp_lite.config import ConfigError, atomic_write_text, preset_name
 
 _CODE = re.compile(r"(```.*?```|`[^`\n]*`)", re.S)  # fenced blocks and inline code spans keep their dollars
 _DISPLAY = re.compile(r"\$\$(.+?)\$\$", re.S)
@@ -55,8 +60,46 @@ def render(notebook: Path, out_dir: Path, *, execute: bool = True, timeout: int 
     config = Config()
     config.TemplateExporter.extra_template_basedirs = [str(Path(__file__).parent / "book_template")]
     exporter = HTMLExporter(config=config, template_name="book")
-    html, _ = exporter.from_notebook_node(nb)
-    return atomic_write_text(out_dir / f"{notebook.stem}.html", html)
+    page, _ = exporter.from_notebook_node(nb)
+    return atomic_write_text(out_dir / f"{notebook.stem}.html", page)
+
+
+def uncommitted() -> bool | None:
+    """Whether the checkout holding the package has uncommitted changes to tracked files (None: not a checkout)."""
+    try:
+        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=Path(__file__).parent,
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(r.stdout.strip()) if r.returncode == 0 else None
+
+
+def title_of(notebook: Path) -> str:
+    """The notebook's first markdown heading (its file name if it has none)."""
+    import nbformat
+
+    for cell in nbformat.read(notebook, as_version=4).cells:
+        if cell.cell_type == "markdown":
+            for line in cell.source.splitlines():
+                if line.startswith("#"):
+                    return line.lstrip("#").strip()
+    return notebook.stem
+
+
+def write_index(out_dir: Path, manifest: dict) -> Path:
+    """``out_dir/book.json`` (``manifest``) and ``out_dir/index.html``: each page linked under its title, with the
+    preset, commit and machine that built it and the seconds each page took."""
+    atomic_write_text(out_dir / "book.json", json.dumps(manifest, indent=1) + "\n")
+    rows = "\n".join(f'<li><a href="{html.escape(p["page"])}">{html.escape(p["title"])}</a> '
+                      f'<small>({p["seconds"]:.0f} s)</small></li>' for p in manifest["pages"])
+    made = html.escape(f"{manifest['preset']} preset, commit {manifest['commit'] or 'unknown'}"
+                       f"{' (uncommitted changes)' if manifest['dirty'] else ''}, built {manifest['built']} on "
+                       f"{manifest['machine']}")
+    page = (f"<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>ntp_lite notebooks</title></head>"
+            f"<body style=\"font-family: sans-serif; max-width: 46em; margin: 2em auto\">\n"
+            f"<h1>ntp_lite: the notebooks with their outputs</h1>\n<p>{made}.</p>\n<ol>\n{rows}\n</ol>\n"
+            f"</body></html>\n")
+    return atomic_write_text(out_dir / "index.html", page)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -66,13 +109,23 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-execute", action="store_true", help="render the notebooks as they are saved")
     p.add_argument("--timeout", type=int, default=3600, help="seconds a cell may run (default 3600)")
     args = p.parse_args(argv)
+    from ntp_lite.studies import provenance
+
+    made, pages = {**provenance(), "dirty": uncommitted()}, []  # before any page is written
     try:
-        pages = [str(render(nb, args.out, execute=not args.no_execute, timeout=args.timeout)) for nb in args.notebooks]
+        for nb in args.notebooks:
+            t0 = time.perf_counter()
+            page = render(nb, args.out, execute=not args.no_execute, timeout=args.timeout)
+            pages.append({"notebook": nb.name, "page": page.name, "title": title_of(nb),
+                          "seconds": round(time.perf_counter() - t0, 1)})
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    print(json.dumps({"pages": pages, "commit": commit or None}))
+    manifest = {"preset": preset_name(None), "executed": not args.no_execute, **made,
+                "built": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "pages": pages}
+    write_index(args.out, manifest)
+    print(json.dumps({"pages": [str(args.out / p["page"]) for p in pages], "index": str(args.out / "index.html"),
+                      "commit": made["commit"], "preset": manifest["preset"]}))
 
 
 if __name__ == "__main__":

@@ -40,9 +40,14 @@ def test_bad_notebook_is_one_line_naming_it(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_cli_prints_its_pages(tmp_path, capsys):
+def test_cli_prints_its_pages_and_writes_what_made_them(tmp_path, capsys):
     path = tmp_path / "01_x.ipynb"
-    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_markdown_cell("$x^2$")]), path)
+    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_markdown_cell("# The <robot>\n\n$x^2$")]), path)
     book.main(["--no-execute", "--out", str(tmp_path / "out"), str(path)])
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert row["pages"] == [str(tmp_path / "out" / "01_x.html")]
+    assert row["pages"] == [str(tmp_path / "out" / "01_x.html")] and row["preset"] in ("tiny", "default")
+    manifest = json.loads((tmp_path / "out" / "book.json").read_text())
+    assert manifest["executed"] is False and manifest["preset"] == row["preset"] and "cores" in manifest["machine"]
+    assert [(p["page"], p["title"]) for p in manifest["pages"]] == [("01_x.html", "The <robot>")]
+    index = (tmp_path / "out" / "index.html").read_text()
+    assert '<a href="01_x.html">The &lt;robot&gt;</a>' in index and f"{row['preset']} preset" in index
