@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 from ntp_lite.config import ConfigError, atomic_write_text, preset_name
 
@@ -64,10 +65,11 @@ def render(notebook: Path, out_dir: Path, *, execute: bool = True, timeout: int 
     return atomic_write_text(out_dir / f"{notebook.stem}.html", page)
 
 
-def uncommitted() -> bool | None:
-    """Whether the checkout holding the package has uncommitted changes to tracked files (None: not a checkout)."""
+def uncommitted(where: Path | None = None) -> bool | None:
+    """Whether the checkout at ``where`` (default: the one holding the package) has uncommitted changes to tracked
+    files (None: not a checkout)."""
     try:
-        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=Path(__file__).parent,
+        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where or Path(__file__).parent,
                            capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
@@ -90,9 +92,10 @@ def write_index(out_dir: Path, manifest: dict) -> Path:
     """``out_dir/book.json`` (``manifest``) and ``out_dir/index.html``: each page linked under its title, with the
     preset, commit and machine that built it and the seconds each page took."""
     atomic_write_text(out_dir / "book.json", json.dumps(manifest, indent=1) + "\n")
-    rows = "\n".join(f'<li><a href="{html.escape(p["page"])}">{html.escape(p["title"])}</a> '
+    rows = "\n".join(f'<li><a href="{html.escape(quote(p["page"]))}">{html.escape(p["title"])}</a> '
                       f'<small>({p["seconds"]:.0f} s)</small></li>' for p in manifest["pages"])
-    made = html.escape(f"{manifest['preset']} preset, commit {manifest['commit'] or 'unknown'}"
+    saved = "" if manifest["executed"] else " (not executed: the outputs saved in the notebooks)"
+    made = html.escape(f"{manifest['preset']} preset{saved}, commit {manifest['commit'] or 'unknown'}"
                        f"{' (uncommitted changes)' if manifest['dirty'] else ''}, built {manifest['built']} on "
                        f"{manifest['machine']}")
     page = (f"<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>ntp_lite notebooks</title></head>"
@@ -112,6 +115,8 @@ def main(argv: list[str] | None = None) -> None:
     from ntp_lite.studies import provenance
 
     made, pages = {**provenance(), "dirty": uncommitted()}, []  # before any page is written
+    for stale in ("index.html", "book.json"):  # a build that stops part-way leaves no manifest of another build
+        (args.out / stale).unlink(missing_ok=True)
     try:
         for nb in args.notebooks:
             t0 = time.perf_counter()

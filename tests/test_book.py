@@ -40,14 +40,33 @@ def test_bad_notebook_is_one_line_naming_it(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_cli_prints_its_pages_and_writes_what_made_them(tmp_path, capsys):
+def test_cli_prints_its_pages_and_writes_what_made_them(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("NTP_LITE_TINY", "1")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "book.json").write_text("{}")  # an earlier build's manifest is replaced
     path = tmp_path / "01_x.ipynb"
     nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_markdown_cell("# The <robot>\n\n$x^2$")]), path)
     book.main(["--no-execute", "--out", str(tmp_path / "out"), str(path)])
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert row["pages"] == [str(tmp_path / "out" / "01_x.html")] and row["preset"] in ("tiny", "default")
+    assert row["pages"] == [str(tmp_path / "out" / "01_x.html")] and row["preset"] == "tiny"
     manifest = json.loads((tmp_path / "out" / "book.json").read_text())
-    assert manifest["executed"] is False and manifest["preset"] == row["preset"] and "cores" in manifest["machine"]
+    assert manifest["executed"] is False and manifest["preset"] == "tiny" and "cores" in manifest["machine"]
+    assert manifest["commit"] == row["commit"] and manifest["dirty"] in (True, False, None)
+    assert isinstance(manifest["pages"][0]["seconds"], float)
     assert [(p["page"], p["title"]) for p in manifest["pages"]] == [("01_x.html", "The <robot>")]
     index = (tmp_path / "out" / "index.html").read_text()
-    assert '<a href="01_x.html">The &lt;robot&gt;</a>' in index and f"{row['preset']} preset" in index
+    assert '<a href="01_x.html">The &lt;robot&gt;</a>' in index and "tiny preset (not executed" in index
+
+
+def test_uncommitted_tells_a_changed_checkout(tmp_path):
+    import subprocess
+
+    assert book.uncommitted(tmp_path) is None  # not a checkout
+    git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    (tmp_path / "a.txt").write_text("1")
+    subprocess.run([*git, "add", "a.txt"], check=True)
+    subprocess.run([*git, "commit", "-qm", "a"], check=True)
+    assert book.uncommitted(tmp_path) is False
+    (tmp_path / "a.txt").write_text("2")
+    assert book.uncommitted(tmp_path) is True
