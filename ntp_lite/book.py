@@ -17,7 +17,6 @@ import argparse
 import html
 import json
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -65,17 +64,6 @@ def render(notebook: Path, out_dir: Path, *, execute: bool = True, timeout: int 
     return atomic_write_text(out_dir / f"{notebook.stem}.html", page)
 
 
-def uncommitted(where: Path | None = None) -> bool | None:
-    """Whether the checkout at ``where`` (default: the one holding the package) has uncommitted changes to tracked
-    files (None: not a checkout)."""
-    try:
-        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where or Path(__file__).parent,
-                           capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return bool(r.stdout.strip()) if r.returncode == 0 else None
-
-
 def title_of(notebook: Path) -> str:
     """The notebook's first markdown heading (its file name if it has none)."""
     import nbformat
@@ -114,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     from ntp_lite.studies import provenance
 
-    made, pages = {**provenance(), "dirty": uncommitted()}, []  # before any page is written
+    made, pages = provenance(), []  # before any page is written
     for stale in ("index.html", "book.json"):  # a build that stops part-way leaves no manifest of another build
         (args.out / stale).unlink(missing_ok=True)
     try:

@@ -413,17 +413,25 @@ def ship_rows(summary: dict, path: str | Path | None = None) -> Path:
     return path
 
 
-def provenance() -> dict:
-    """The commit (when the package sits in a git checkout) and the machine a row runs on."""
+def provenance(where: Path | None = None) -> dict:
+    """The commit and whether the checkout has uncommitted changes to tracked files (both None outside a git
+    checkout), and the machine: what a shipped row or a kept book says made it. ``where``: the checkout (default: the
+    one holding the package)."""
     import os
     import platform
     import subprocess
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, text=True,
-                                capture_output=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        commit = None
+    def git(*args: str) -> str | None:
+        try:
+            r = subprocess.run(["git", *args], cwd=where or Path(__file__).parent, text=True, capture_output=True,
+                               timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    commit = git("rev-parse", "--short", "HEAD") or None
+    status = git("status", "--porcelain", "--untracked-files=no")
+    dirty = None if commit is None or status is None else bool(status)
     cpu = platform.processor() or platform.machine()
     try:  # the model name alone hides the CPU's generation, and another one trains other weights bit for bit
         info = dict(line.split(":", 1) for line in Path("/proc/cpuinfo").read_text().split("\n\n")[0].splitlines()
@@ -433,7 +441,7 @@ def provenance() -> dict:
                f"{'AVX-512' if 'avx512f' in info.get('flags', '').split() else 'no AVX-512'})")
     except (OSError, KeyError, ValueError):
         pass
-    return {"commit": commit, "machine": f"{cpu}, {os.cpu_count()} cores"}
+    return {"commit": commit, "dirty": dirty, "machine": f"{cpu}, {os.cpu_count()} cores"}
 
 
 # --- running a study ---------------------------------------------------------------------------------------------

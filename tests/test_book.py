@@ -58,15 +58,17 @@ def test_cli_prints_its_pages_and_writes_what_made_them(tmp_path, capsys, monkey
     assert '<a href="01_x.html">The &lt;robot&gt;</a>' in index and "tiny preset (not executed" in index
 
 
-def test_uncommitted_tells_a_changed_checkout(tmp_path):
+def test_provenance_tells_a_changed_checkout(tmp_path):
     import subprocess
 
-    assert book.uncommitted(tmp_path) is None  # not a checkout
+    from ntp_lite.studies import provenance
+
+    assert provenance(tmp_path)["dirty"] is None  # not a checkout
     git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
     subprocess.run([*git, "init", "-q"], check=True)
     (tmp_path / "a.txt").write_text("1")
     subprocess.run([*git, "add", "a.txt"], check=True)
     subprocess.run([*git, "commit", "-qm", "a"], check=True)
-    assert book.uncommitted(tmp_path) is False
+    assert provenance(tmp_path)["dirty"] is False
     (tmp_path / "a.txt").write_text("2")
-    assert book.uncommitted(tmp_path) is True
+    assert provenance(tmp_path)["dirty"] is True
