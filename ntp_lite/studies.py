@@ -70,6 +70,10 @@ class Row:
     # replaces the count ``data_scale`` gives
     data: dict = field(default_factory=dict)
     data_scale: float = 1.0  # teacher episodes, as a multiple of the preset's
+    # optimizer steps as a multiple of the preset's, rounded up to a whole checkpoint interval (applied after
+    # ``train``): a row whose windows are partly observation-only can give the action loss as many labelled windows
+    # as a row on complete episodes alone
+    steps_scale: float = 1.0
     seed: int = 0  # training seed
     scenarios: tuple[str, ...] = ("protocol",)
     # the kit's deployment: the weights closed-loop selection chooses among the run's kept ones and its final ones
@@ -107,6 +111,11 @@ def _rows() -> dict[str, list[Row]]:
                         # episodes shape the pre-training only, the action head is fine-tuned on complete ones
                         r(BASELINE, name="complete + observation-only, staged", sources=DATA_SOURCES,
                           train=_kit(staged=True, pretrain_fraction=0.25), scenarios=("protocol", "command")),
+                        # the joint row with as many action-labelled windows as "complete only": on the default
+                        # preset the complete episodes hold 0.594 of the full mix's training frames, and 4,000 steps
+                        # / 0.594 -> 6,750 (research log, "As many labelled windows")
+                        r(BASELINE, name="complete + observation-only, labelled windows matched", sources=DATA_SOURCES,
+                          steps_scale=6750 / 4000, scenarios=("protocol", "command")),
                         r(PAPER, name="the paper's recipe (complete + observation-only)", sources=DATA_SOURCES,
                           scenarios=("protocol", "command"))],
         "seeds": [r(BASELINE, name=f"baseline, seed {s}", seed=s) for s in (0, 1, 2)],
@@ -239,7 +248,12 @@ def train_config(row: Row, preset: str):
             mcfg = mcfg.replace(d_model=TINY_WIDTHS[size])
         else:
             mcfg = type(mcfg).sized(size, context=mcfg.context)
-    return override(cfg.replace(model=mcfg), {"model": model, **row.train})
+    cfg = override(cfg.replace(model=mcfg), {"model": model, **row.train})
+    if row.steps_scale != 1.0:
+        if not row.steps_scale > 0:
+            raise ConfigError(f"study row {row.name!r}: steps_scale {row.steps_scale!r}; expected a number above 0")
+        cfg = cfg.replace(steps=int(np.ceil(cfg.steps * row.steps_scale / cfg.ckpt_interval)) * cfg.ckpt_interval)
+    return cfg
 
 
 def steps(row: Row, preset: str) -> list:
@@ -289,7 +303,8 @@ def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
     heldout = heldout_error((chosen or tr)["checkpoint"], res["heldout"]["dataset"],
                             HELDOUT_WINDOWS)["heldout_prediction_error"]
     return {"row": row.name, "model": row.model, "train": row.train, "sources": list(row.sources),
-            "data_scale": row.data_scale, **({"data": row.data} if row.data else {}), "training_seed": row.seed,
+            "data_scale": row.data_scale, **({"data": row.data} if row.data else {}),
+            **({"steps_scale": row.steps_scale} if row.steps_scale != 1.0 else {}), "training_seed": row.seed,
             "loop": row.loop,
             "checkpoint": (chosen or tr)["checkpoint"], "selected_step": chosen["step"] if chosen else None,
             "n_params": tr["n_params"], "val_prediction_error": tr["val_prediction_error"],

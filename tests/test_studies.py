@@ -79,9 +79,11 @@ def test_study_cli(tmp_path, capsys):
     rows = m["action_free"]["rows"]
     assert [r["row"] for r in rows] == ["complete only", "complete + observation-only",
                                         "complete + observation-only, staged",
+                                        "complete + observation-only, labelled windows matched",
                                         "the paper's recipe (complete + observation-only)"]
-    assert [r["loop"] for r in rows] == [True, True, True, False]  # the kit's recipe in its loop; the paper's alone
-    assert rows[0]["selected_step"] is not None and rows[3]["selected_step"] is None
+    assert [r["loop"] for r in rows] == [True, True, True, True, False]  # the paper's alone
+    assert rows[0]["selected_step"] is not None and rows[4]["selected_step"] is None
+    assert rows[3]["steps_scale"] == 6750 / 4000 and "steps_scale" not in rows[1]
     assert rows[2]["val_prediction_error"] != rows[1]["val_prediction_error"]  # the staged row is its own model
     assert studies.rows("action_free")[2].train["staged"] and not studies.rows("action_free")[1].train.get("staged")
     assert all(np.isfinite(r["protocol_tracking_error_mean"]) for r in rows)
@@ -288,3 +290,16 @@ def test_a_study_read_from_the_shipped_rows_finds_a_row_by_hash_under_any_study_
     assert not (tmp_path / "out").exists()  # reading writes nothing
     with pytest.raises(ConfigError, match="--shipped-only with --rerun"):
         studies.run("scaling", tmp_path / "out", preset="tiny", train=False, use_shipped=False)
+
+
+def test_steps_scale_scales_the_presets_steps_to_whole_checkpoint_intervals():
+    base = studies.BASELINE
+    scaled = dataclasses.replace(base, steps_scale=6750 / 4000)
+    assert studies.train_config(scaled, "default").steps == 6750  # the preset's 4,000 × 1.6875
+    tiny = studies.train_config(scaled, "tiny")
+    assert tiny.steps % tiny.ckpt_interval == 0 and tiny.steps >= studies.train_config(base, "tiny").steps * 1.6875
+    # the same training as the steps written out: the same row hash (the name is not in it)
+    explicit = dataclasses.replace(base, name="other", train={**base.train, "steps": 6750})
+    assert studies.row_hash(scaled, "default", 0) == studies.row_hash(explicit, "default", 0)
+    with pytest.raises(ConfigError, match="steps_scale"):
+        studies.train_config(dataclasses.replace(base, steps_scale=0.0), "default")
