@@ -4,9 +4,9 @@ Rule: each notebook is executed and exported to HTML with its outputs; the math 
 ``$$…$$``, outside code) is turned into MathML by ``latex2mathml`` first, which every current browser draws
 natively, and the page carries no MathJax script. Why: nbconvert's pages load MathJax from a CDN, so offline they
 show raw ``$…$``. Beside the pages: ``index.html`` (the contents, each page's title and build time) and
-``book.json`` (the preset, commit, machine and seconds per page), so a kept book says what made it. ``make book``
-(tiny preset, ``runs/book``) and ``make book BOOK_TINY=0 BOOK_OUT=docs/book`` (the default preset's book the
-repository keeps) call it.
+``book.json`` (the preset, commit and whether it had uncommitted changes, machine and seconds per page), so a kept
+book says what made it. ``make book`` (tiny preset, ``runs/book``) and ``make book BOOK_TINY=0 BOOK_OUT=docs/book``
+(the default preset's book the repository keeps) call it.
 
     .venv/bin/python -m ntp_lite.book --out runs/book notebooks/0*.ipynb
 """
@@ -27,6 +27,10 @@ from ntp_lite.config import ConfigError, atomic_write_text, preset_name
 _CODE = re.compile(r"(```.*?```|`[^`\n]*`)", re.S)  # fenced blocks and inline code spans keep their dollars
 _DISPLAY = re.compile(r"\$\$(.+?)\$\$", re.S)
 _INLINE = re.compile(r"(?<![\\$])\$(?!\s)([^$\n]+?)(?<!\s)\$(?!\$)")
+
+
+#: what the index says of the checkout's state (``studies.provenance``'s ``dirty``)
+DIRTY = {True: " (uncommitted changes)", False: "", None: " (uncommitted changes unknown)"}
 
 
 def math_to_mathml(markdown: str) -> str:
@@ -84,7 +88,7 @@ def write_index(out_dir: Path, manifest: dict) -> Path:
                       f'<small>({p["seconds"]:.0f} s)</small></li>' for p in manifest["pages"])
     saved = "" if manifest["executed"] else " (not executed: the outputs saved in the notebooks)"
     made = html.escape(f"{manifest['preset']} preset{saved}, commit {manifest['commit'] or 'unknown'}"
-                       f"{' (uncommitted changes)' if manifest['dirty'] else ''}, built {manifest['built']} on "
+                       f"{DIRTY[manifest['dirty']] if manifest['commit'] else ''}, built {manifest['built']} on "
                        f"{manifest['machine']}")
     page = (f"<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>ntp_lite notebooks</title></head>"
             f"<body style=\"font-family: sans-serif; max-width: 46em; margin: 2em auto\">\n"

@@ -10,7 +10,8 @@ the cache look-ups, and two studies that share a row (every study's ``baseline``
 
 A row's difference means something only against the spread between training seeds, so ``seeds`` (``--seeds 0,1,2``)
 runs every row at each of them (:func:`plan`). Finished rows can ship with the kit (``--ship``:
-``ntp_lite/results/study_rows.jsonl``, each with its config hash, commit, machine and wall time); a study takes a
+``ntp_lite/results/study_rows.jsonl``, each with its config hash, commit, uncommitted-changes flag, machine and wall
+time); a study takes a
 shipped row instead of training it again, so a study longer than one sitting finishes across several, and
 :func:`stale_rows` lists the shipped rows the current code would no longer produce. Rows run here one after another
 (``--executor local``) or as jobs of submitit's local or Slurm executor (``--executor slurm --partition P``).
@@ -29,8 +30,9 @@ student walks) with one thing changed, so that a difference is one lever's on th
 * ``action_free``: complete (teacher) episodes only vs complete + observation-only (model-based, synthetic gait
   and DeepMimic retargeted, emulated video), trained jointly and staged (pre-trained on every episode's
   observations for the first quarter of the steps, then fine-tuned with actions on the complete ones), on the
-  protocol and on unseen (backward) commands; and the paper's own recipe on all of that data (its training, its
-  final weights, no loop);
+  protocol and on unseen (backward) commands; the joint row trained for as many action-labelled windows as
+  complete episodes alone get (× 6,750 / 4,000 steps, ``Row.steps_scale``); and the paper's own recipe on all of
+  that data (its training, its final weights, no loop);
 * ``seeds``: ``baseline`` at training seeds 0, 1, 2, so every difference can be read against seed noise;
 * ``correlation``: every model of the others (rows that resolve to the same model count once), tracking error vs
   held-out prediction error, Pearson r with a bootstrap 95 % CI over the models (paper: r = 0.87 over 14 models;
@@ -70,9 +72,9 @@ class Row:
     # replaces the count ``data_scale`` gives
     data: dict = field(default_factory=dict)
     data_scale: float = 1.0  # teacher episodes, as a multiple of the preset's
-    # optimizer steps as a multiple of the preset's, rounded up to a whole checkpoint interval (applied after
-    # ``train``): a row whose windows are partly observation-only can give the action loss as many labelled windows
-    # as a row on complete episodes alone
+    # optimizer steps (the preset's, after ``train``) times this, rounded up to whole ``ckpt_interval``s so the
+    # final and the kept weights stay on one grid; both stages when staged. So a row whose windows are partly
+    # observation-only can give the action loss as many labelled windows as a row on complete episodes alone
     steps_scale: float = 1.0
     seed: int = 0  # training seed
     scenarios: tuple[str, ...] = ("protocol",)
@@ -113,7 +115,8 @@ def _rows() -> dict[str, list[Row]]:
                           train=_kit(staged=True, pretrain_fraction=0.25), scenarios=("protocol", "command")),
                         # the joint row with as many action-labelled windows as "complete only": on the default
                         # preset the complete episodes hold 0.594 of the full mix's training frames, and 4,000 steps
-                        # / 0.594 -> 6,750 (research log, "As many labelled windows")
+                        # / 0.594 -> 6,750 (on other presets the same factor; research log, "As many labelled
+                        # windows")
                         r(BASELINE, name="complete + observation-only, labelled windows matched", sources=DATA_SOURCES,
                           steps_scale=6750 / 4000, scenarios=("protocol", "command")),
                         r(PAPER, name="the paper's recipe (complete + observation-only)", sources=DATA_SOURCES,
@@ -250,9 +253,12 @@ def train_config(row: Row, preset: str):
             mcfg = type(mcfg).sized(size, context=mcfg.context)
     cfg = override(cfg.replace(model=mcfg), {"model": model, **row.train})
     if row.steps_scale != 1.0:
-        if not row.steps_scale > 0:
-            raise ConfigError(f"study row {row.name!r}: steps_scale {row.steps_scale!r}; expected a number above 0")
-        cfg = cfg.replace(steps=int(np.ceil(cfg.steps * row.steps_scale / cfg.ckpt_interval)) * cfg.ckpt_interval)
+        if not (np.isfinite(row.steps_scale) and row.steps_scale > 0):
+            raise ConfigError(f"study row {row.name!r}: steps_scale {row.steps_scale!r}; expected a finite number "
+                              f"above 0")
+        # rounded to 9 places first, so that 3000 × 1.1 / 300 = 11.000000000000002 is 11 intervals, not 12
+        n = int(np.ceil(round(cfg.steps * row.steps_scale / cfg.ckpt_interval, 9)))
+        cfg = cfg.replace(steps=n * cfg.ckpt_interval)
     return cfg
 
 
@@ -385,7 +391,8 @@ def _loop_key(row: Row, preset: str) -> dict:
 
 
 # --- rows shipped with the kit ---------------------------------------------------------------------------------
-#: finished rows of the studies, one JSON object per line, with the hash, commit, machine and wall time that made them
+#: finished rows of the studies, one JSON object per line, with the hash, commit (and whether it had uncommitted
+#: changes), machine and wall time that made them
 SHIPPED_ROWS = Path(__file__).resolve().parent / "results" / "study_rows.jsonl"
 
 
@@ -430,8 +437,8 @@ def ship_rows(summary: dict, path: str | Path | None = None) -> Path:
 
 def provenance(where: Path | None = None) -> dict:
     """The commit and whether the checkout has uncommitted changes to tracked files (both None outside a git
-    checkout), and the machine: what a shipped row or a kept book says made it. ``where``: the checkout (default: the
-    one holding the package)."""
+    checkout; the flag None also where ``git status`` fails), and the machine: what a shipped row or a kept book says
+    made it. ``where``: the checkout (default: the one holding the package)."""
     import os
     import platform
     import subprocess

@@ -119,7 +119,7 @@ class TrainConfig(Presets):
     def kept_steps(self) -> list[int]:
         """The steps whose weights are kept beside the final ones (``keep_checkpoints``), in order."""
         steps = list(range(self.ckpt_interval, self.steps, self.ckpt_interval))
-        return steps[len(steps) - self.keep_checkpoints:] if self.keep_checkpoints else []
+        return steps[max(0, len(steps) - self.keep_checkpoints):] if self.keep_checkpoints else []
 
     def _cross_checks(self) -> None:
         if not isinstance(self.model, ModelConfig):

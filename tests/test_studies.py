@@ -83,7 +83,8 @@ def test_study_cli(tmp_path, capsys):
                                         "the paper's recipe (complete + observation-only)"]
     assert [r["loop"] for r in rows] == [True, True, True, True, False]  # the paper's alone
     assert rows[0]["selected_step"] is not None and rows[4]["selected_step"] is None
-    assert rows[3]["steps_scale"] == 6750 / 4000 and "steps_scale" not in rows[1]
+    saved = json.loads((tmp_path / "studies" / "action_free.json").read_text())["rows"]  # every field run_row gives
+    assert saved[3]["steps_scale"] == 6750 / 4000 and "steps_scale" not in saved[1]
     assert rows[2]["val_prediction_error"] != rows[1]["val_prediction_error"]  # the staged row is its own model
     assert studies.rows("action_free")[2].train["staged"] and not studies.rows("action_free")[1].train.get("staged")
     assert all(np.isfinite(r["protocol_tracking_error_mean"]) for r in rows)
@@ -263,6 +264,9 @@ def test_the_cost_benchmark_times_every_row_whose_model_or_batch_differs_from_th
     # rows that resolve to the baseline's model and batch train at its speed by construction, listed, not timed
     assert {"scaling: data ×2", "scaling: context 32", "scaling: model medium", "ablations: staged training",
             "action_free: complete + observation-only"} <= set(same)
+    # a row that trains for more steps says how many times the baseline's training it takes
+    assert ("action_free: complete + observation-only, labelled windows matched (6750 steps: 1.69× the baseline's)"
+            in same)
     assert not {"context 32", "model medium", "data ×2"} & set(timed)
 
 
@@ -301,5 +305,7 @@ def test_steps_scale_scales_the_presets_steps_to_whole_checkpoint_intervals():
     # the same training as the steps written out: the same row hash (the name is not in it)
     explicit = dataclasses.replace(base, name="other", train={**base.train, "steps": 6750})
     assert studies.row_hash(scaled, "default", 0) == studies.row_hash(explicit, "default", 0)
-    with pytest.raises(ConfigError, match="steps_scale"):
-        studies.train_config(dataclasses.replace(base, steps_scale=0.0), "default")
+    assert studies.train_config(dataclasses.replace(base, steps_scale=1.1), "default").steps == 4500  # 17.6 -> 18
+    for bad in (0.0, float("inf"), float("nan")):
+        with pytest.raises(ConfigError, match="steps_scale"):
+            studies.train_config(dataclasses.replace(base, steps_scale=bad), "default")

@@ -102,7 +102,9 @@ def test_same_seed_same_bytes_other_seed_other_weights(tmp_path, data):
 def test_kept_checkpoints_are_the_weights_at_their_steps_and_leave_training_unchanged(tmp_path, data):
     cfg = TrainConfig.tiny().replace(steps=40, ckpt_interval=10, eval_interval=20)
     kept = cfg.replace(keep_checkpoints=2)
-    assert kept.kept_steps() == [20, 30] and cfg.kept_steps() == [] and kept.replace(keep_checkpoints=9).kept_steps() \
+    assert kept.kept_steps() == [20, 30] and cfg.kept_steps() == []
+    # more asked than the run has: all of them (4 of 3 once gave the last one only)
+    assert kept.replace(keep_checkpoints=9).kept_steps() == kept.replace(keep_checkpoints=4).kept_steps() \
         == [10, 20, 30]
     plain, r = train(cfg, [data], tmp_path / "plain", progress=False), train(kept, [data], tmp_path / "kept",
                                                                              progress=False)

@@ -11,7 +11,8 @@ order reversed every other round), and prints each one's ratio to the baseline: 
 against the baseline's best (a shared machine only ever slows a timing down). A row's training-time estimate is
 its training ratio times the baseline's training time on the same machine (``samples_per_second`` in a run's
 ``metrics.json``). Rows that share the baseline's model and batch (staged training, the data scales, the
-action-free rows) train at its speed by construction and are listed as such, not timed; a row whose model differs
+action-free rows) train at its speed per step by construction and are listed as such, not timed (with their steps
+where those differ: ``Row.steps_scale``); a row whose model differs
 only in its loss (action-only) is timed. It asserts nothing.
 
     .venv/bin/python -m ntp_lite.benchmarks.study_cost [--steps 6] [--act-steps 60] [--rounds 3]
@@ -47,7 +48,9 @@ def timed_configs(preset: str) -> tuple[dict, list[str]]:
         for row in studies.rows(study):
             cfg = studies.train_config(row, preset)
             if (cfg.model, cfg.batch_size) == (base.model, base.batch_size):
-                same.append(f"{study}: {row.name}")
+                more = (f" ({cfg.steps} steps: {cfg.steps / base.steps:.2f}× the baseline's)"
+                        if cfg.steps != base.steps else "")
+                same.append(f"{study}: {row.name}{more}")
             elif row.name not in out:
                 out[row.name] = cfg
     return out, same
