@@ -11,8 +11,8 @@ the cache look-ups, and two studies that share a row (every study's ``baseline``
 A row's difference means something only against the spread between training seeds, so ``seeds`` (``--seeds 0,1,2``)
 runs every row at each of them (:func:`plan`). Finished rows can ship with the kit (``--ship``:
 ``ntp_lite/results/study_rows.jsonl``, each with its config hash, commit, uncommitted-changes flag, machine and wall
-time); a study takes a
-shipped row instead of training it again, so a study longer than one sitting finishes across several, and
+time); a study takes a shipped row instead of training it again, so a study longer than one sitting finishes across
+several, and
 :func:`stale_rows` lists the shipped rows the current code would no longer produce. Rows run here one after another
 (``--executor local``) or as jobs of submitit's local or Slurm executor (``--executor slurm --partition P``).
 

@@ -12,8 +12,8 @@ against the baseline's best (a shared machine only ever slows a timing down). A 
 its training ratio times the baseline's training time on the same machine (``samples_per_second`` in a run's
 ``metrics.json``). Rows that share the baseline's model and batch (staged training, the data scales, the
 action-free rows) train at its speed per step by construction and are listed as such, not timed (with their steps
-where those differ: ``Row.steps_scale``); a row whose model differs
-only in its loss (action-only) is timed. It asserts nothing.
+where those differ: ``Row.steps_scale``); a row whose model differs only in its loss (action-only) is timed. It
+asserts nothing.
 
     .venv/bin/python -m ntp_lite.benchmarks.study_cost [--steps 6] [--act-steps 60] [--rounds 3]
 """
