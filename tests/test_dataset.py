@@ -350,6 +350,28 @@ def test_cluster_shards_then_finalize_equal_a_single_run(tmp_path):
     assert _tree_bytes(tmp_path / "two") == _tree_bytes(tmp_path / "one")
 
 
+def test_a_generator_started_during_another_ones_claim_joins_it(tmp_path, monkeypatch):
+    # Two notebooks building one dataset at once: the second generator starts while the first is writing its run
+    # file (the moment a half-claimed root could look like a foreign dataset); both finish with the same bytes.
+    import ntp_lite.config as config_module
+
+    make = _fake_maker(fall_every=3)
+    _gen(tmp_path / "ref", make)
+    real_replace, others = config_module.os.replace, []
+
+    def replace(src, dst):
+        if Path(dst).name == "ntp_run.json" and not others:
+            others.append(None)
+            others[0] = _gen(tmp_path / "ds", make)  # the other generator runs to the end in this window
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(config_module.os, "replace", replace)
+    first = _gen(tmp_path / "ds", make)
+    assert others and others[0].shards_done == [0, 1, 2]
+    assert first.finalized and first.shards_skipped == [0, 1, 2]  # it joined the run and redid nothing
+    assert _tree_bytes(tmp_path / "ds") == _tree_bytes(tmp_path / "ref")
+
+
 def test_rerun_with_a_different_config_is_refused(tmp_path):
     make = _fake_maker()
     _gen(tmp_path / "ds", make)

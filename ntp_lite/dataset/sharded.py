@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -153,7 +155,22 @@ def _run_spec(config: Any, seed: int, n_episodes: int, shard_size: int, keep_fal
 
 
 def _claim_root(root: Path, spec: dict) -> None:
+    """Take ``root`` for the run ``spec``, or check that the run already there is the same one.
+
+    A fresh root is claimed by renaming a ``meta`` folder that already holds the run file into place: a rename
+    is atomic and fails where ``meta`` exists, so two generators started together on one root (two notebooks
+    building the same dataset) never see a ``meta`` without its run file, and the later one joins the run."""
     run_path = root / RUN_FILE
+    if not run_path.exists() and not (root / "meta").exists() and not (root / "data").exists():
+        root.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".meta-claim-", dir=root))
+        atomic_write_text(staging / Path(RUN_FILE).name, json_bytes(spec))
+        try:
+            staging.rename(root / Path(RUN_FILE).parent)
+        except OSError:  # another generator claimed it first: check its run below
+            shutil.rmtree(staging, ignore_errors=True)
+        else:
+            return
     if run_path.exists():
         old = read_json(run_path)
         for key in ("config_hash", "seed", "n_episodes", "shard_size", "keep_falls", "writer_version"):
@@ -165,9 +182,7 @@ def _claim_root(root: Path, spec: dict) -> None:
                     f"refusing to mix in {key}={spec[key]!r} (use another root)",
                 )
         return
-    if (root / "meta").exists() or (root / "data").exists():
-        raise DatasetError(root, "root", "holds a dataset not made by generate(); use an empty folder")
-    atomic_write_text(run_path, json_bytes(spec))
+    raise DatasetError(root, "root", "holds a dataset not made by generate(); use an empty folder")
 
 
 def _check_int(name: str, value: Any, lo: int) -> int:
