@@ -118,6 +118,7 @@ class Batch:
     targets: torch.Tensor  # (B, L, m+n) what each token's output should be
     loss_mask: torch.Tensor  # (B, L, m+n) bool: which target elements are scored
     task_index: torch.Tensor  # (B,) long: source of each window
+    weight: torch.Tensor  # (B,) float: each window's weight in the training loss (1 unless the run sets one)
 
     def to(self, device) -> Batch:
         return Batch(**{k: v.to(device) for k, v in self.__dict__.items()})
@@ -148,9 +149,10 @@ class EpisodeWindows:
     indexing (no Python loop over windows)."""
 
     def __init__(self, episodes: Sequence, cfg: ModelConfig, normalizer: Normalizer,
-                 action_targets: Sequence[bool] | None = None):
+                 action_targets: Sequence[bool] | None = None, weights: Sequence[float] | None = None):
         """``action_targets`` (per episode; None: all True): False keeps an episode's actions as previous-action
-        inputs but out of the loss (inferred actions shown, never imitated)."""
+        inputs but out of the loss (inferred actions shown, never imitated). ``weights`` (per episode; None: all
+        1): each window's weight in the training loss, that of the episode it ends in."""
         m, n = cfg.obs_dim, cfg.action_dim
         if normalizer.obs_dim != m or normalizer.action_dim != n:
             raise ModelError(f"statistics: dims ({normalizer.obs_dim}, {normalizer.action_dim}) do not match the "
@@ -176,6 +178,10 @@ class EpisodeWindows:
         task_of = {t: i for i, t in enumerate(TASKS)}
         per_episode = [np.full(T, task_of.get(str(e.task), -1)) for T, e in zip(lengths, episodes, strict=True)]
         self.task = np.concatenate(per_episode) if lengths else np.zeros(0, np.int64)
+        if weights is not None and len(weights) != len(episodes):
+            raise ModelError(f"weights: {len(weights)} for {len(episodes)} episodes")
+        per_step = np.repeat(np.asarray(weights if weights is not None else [1.0] * len(lengths), np.float32), lengths)
+        self.weight = per_step if lengths else np.zeros(0, np.float32)
         self.episode_lengths = lengths
         # a window may end at any step with a next observation: local index <= T - 2
         last = np.concatenate([np.arange(T) == T - 1 for T in lengths]) if lengths else np.zeros(0, bool)
@@ -224,7 +230,7 @@ class EpisodeWindows:
         f = torch.from_numpy
         return Batch(obs=f(obs.astype(np.float32)), prev_action=f(prev_action.astype(np.float32)),
                      prev_has=f(prev_has), valid=f(valid), targets=f(targets.astype(np.float32)),
-                     loss_mask=f(mask), task_index=f(self.task[g].astype(np.int64)))
+                     loss_mask=f(mask), task_index=f(self.task[g].astype(np.int64)), weight=f(self.weight[g]))
 
 
 def split_prediction(pred: torch.Tensor, cfg: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:

@@ -108,6 +108,11 @@ class TrainConfig(Presets):
     # inputs only, their targets stay out of the loss and the statistics and fine-tuning are the mask token's
     action_free_actions: str = param("mask", choices=("mask", "inverse_dynamics", INPUTS_ONLY),
                                      added=True)
+    # weight of the observation-only episodes' windows (state prediction only) in the training loss, the complete
+    # episodes' windows weighing 1: the loss is the weighted mean over the scored elements, in every stage. 1: the
+    # paper's plain mean; below 1 (opt-in, a DEPARTURE) the action-free data shapes the model less than the
+    # teacher's episodes. Episodes whose actions are loss targets (inferred ones included) are complete
+    observation_only_weight: float = param(1.0, ge=0, le=1, added=True)
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
     ckpt_interval: int = param(250, ge=1, integer=True)  # also the spacing of the kept weights
@@ -388,8 +393,9 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     # the action statistics and the fine-tuning stage are the action targets' (inputs-only labels are neither)
     normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
                                            for e, t in zip(train_eps, targets, strict=True)])
-    win = EpisodeWindows(train_eps, mcfg, normalizer, targets)
     is_complete = [t and bool(np.any(e.has_action)) for e, t in zip(train_eps, targets, strict=True)]
+    weight = [1.0 if c else cfg.observation_only_weight for c in is_complete]
+    win = EpisodeWindows(train_eps, mcfg, normalizer, targets, weight)
     complete_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
     # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'
     finetune_eps = complete_eps + ([e for e, c in zip(train_eps, is_complete, strict=True) if not c]
@@ -407,8 +413,9 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
                          f"(need at least 2 frames)")
     finetune = win
     if cfg.staged:
-        finetune = EpisodeWindows(finetune_eps, mcfg, normalizer,
-                                  [True] * len(complete_eps) + [False] * (len(finetune_eps) - len(complete_eps)))
+        n_obs_only = len(finetune_eps) - len(complete_eps)
+        finetune = EpisodeWindows(finetune_eps, mcfg, normalizer, [True] * len(complete_eps) + [False] * n_obs_only,
+                                  [1.0] * len(complete_eps) + [cfg.observation_only_weight] * n_obs_only)
     data = RunData(windows=win, finetune=finetune, finetune_complete=sum(max(len(e.obs) - 1, 0) for e in complete_eps),
                    val=val_win, val_idx=val_idx, normalizer=normalizer, train_episodes=len(train_eps),
                    val_episodes=len(val_eps), val_source=val_source, summary=data_summary(datasets))
@@ -449,9 +456,13 @@ def train_step(model: NTPTransformer, opt: torch.optim.Optimizer, batch: Batch, 
 
     The loss is the masked mean of paper eq. 3 over the whole global batch, whatever the process count: the
     squared errors (a binned head's cross-entropies) are summed here and divided by the all-reduced count;
-    gradients are all-reduced (summed)."""
-    sq = model.loss_terms(*batch.inputs(), batch.targets, batch.loss_mask).sum()
-    count = _all_reduce(batch.loss_mask.sum().to(torch.float32), world).clamp_min(1)
+    gradients are all-reduced (summed). With ``observation_only_weight`` below 1, sums and count are weighted by
+    each window's weight (:attr:`Batch.weight`)."""
+    terms, mask = model.loss_terms(*batch.inputs(), batch.targets, batch.loss_mask), batch.loss_mask.to(torch.float32)
+    if cfg.observation_only_weight != 1:  # weighted windows (at 1 the sums are the plain ones, bit for bit)
+        terms, mask = terms * batch.weight[:, None, None], mask * batch.weight[:, None, None]
+    sq = terms.sum()
+    count = _all_reduce(mask.sum(), world).clamp_min(1)
     loss = sq / count
     opt.zero_grad(set_to_none=True)
     loss.backward()

@@ -341,3 +341,45 @@ def test_train_step_minimises_the_masked_loss_with_decay_on_matrices_only(data):
     for _ in range(20):
         train_step(model, opt, b, cfg)
     assert masked_mse(model(*b.inputs())[0], b.targets, b.loss_mask).item() < before
+
+
+def test_observation_only_weight_scales_the_action_free_windows_in_the_loss(tmp_path, data):
+    from ntp_lite.train import make_optimizer, train_step
+
+    eps = open_dataset(data).episodes
+    complete = [e for e in eps if e.has_action.any()]
+    other = [e for e in eps if not e.has_action.any()]
+    norm = Normalizer.from_episodes(eps)
+    base = TrainConfig.tiny()
+
+    def loss_of(cfg, batch):  # the loss train_step reports (and minimises) for a fresh model of seed 0, no dropout
+        torch.manual_seed(0)
+        model = NTPTransformer(cfg.model).eval()
+        return train_step(model, make_optimizer(model, cfg), batch, cfg).item()
+
+    for w in (0.0, 0.25):
+        cfg = base.replace(observation_only_weight=w)
+        windows = EpisodeWindows(complete + other, cfg.model, norm, weights=[1.0] * len(complete) + [w] * len(other))
+        idx = np.arange(0, len(windows), 5)
+        b = windows.batch(idx)
+        obs_only = ~b.loss_mask[..., cfg.model.obs_dim:].any(dim=(1, 2))
+        assert obs_only.any() and not obs_only.all() and (b.weight == torch.where(obs_only, w, 1.0)).all()
+        torch.manual_seed(0)
+        pred = NTPTransformer(cfg.model).eval()(*b.inputs())[0]
+        sq = torch.where(b.loss_mask, pred - b.targets, 0).pow(2) * b.weight[:, None, None]
+        weighted = (sq.sum() / (b.loss_mask * b.weight[:, None, None]).sum()).item()
+        assert loss_of(cfg, b) == pytest.approx(weighted, rel=1e-5)
+        assert weighted != pytest.approx(masked_mse(pred, b.targets, b.loss_mask).item(), rel=1e-3)
+        if w == 0:  # the complete windows alone decide the loss
+            assert loss_of(cfg, b) == pytest.approx(loss_of(base, windows.batch(idx[~obs_only.numpy()])), rel=1e-5)
+    # a run records it and trains other weights; the default leaves the config (and every run folder) as it was
+    r = train(base.replace(steps=6, observation_only_weight=0.25), [data], tmp_path / "w", progress=False)
+    _, _, meta = load_checkpoint(r.checkpoint)
+    assert meta["train_config"]["observation_only_weight"] == 0.25
+    plain = train(base.replace(steps=6), [data], tmp_path / "plain", progress=False)
+    assert Path(r.checkpoint).read_bytes() != Path(plain.checkpoint).read_bytes()
+    assert "observation_only_weight" not in json.loads((Path(plain.checkpoint).parent / "config.json").read_text())[
+        "train"]
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match="observation_only_weight"):
+            base.replace(observation_only_weight=bad)
