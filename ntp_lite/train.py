@@ -140,6 +140,11 @@ class TrainConfig(Presets):
             raise ConfigError(f"TrainConfig.finetune_observation_share: {share!r} needs observation-only windows "
                               f"that train the state prediction (model.loss 'state_action', action_free_actions not "
                               f"'inverse_dynamics'), got {self.model.loss!r} and {self.action_free_actions!r}")
+        weight = self.observation_only_weight
+        if weight != 1 and (self.model.loss != "state_action" or self.action_free_actions == "inverse_dynamics"):
+            raise ConfigError(f"TrainConfig.observation_only_weight: {weight!r} weighs observation-only windows that "
+                              f"train the state prediction (model.loss 'state_action', action_free_actions not "
+                              f"'inverse_dynamics'), got {self.model.loss!r} and {self.action_free_actions!r}")
 
     @classmethod
     def tiny(cls) -> TrainConfig:
@@ -460,9 +465,11 @@ def train_step(model: NTPTransformer, opt: torch.optim.Optimizer, batch: Batch, 
     each window's weight (:attr:`Batch.weight`)."""
     terms, mask = model.loss_terms(*batch.inputs(), batch.targets, batch.loss_mask), batch.loss_mask.to(torch.float32)
     if cfg.observation_only_weight != 1:  # weighted windows (at 1 the sums are the plain ones, bit for bit)
-        terms, mask = terms * batch.weight[:, None, None], mask * batch.weight[:, None, None]
+        w = batch.weight[:, None, None]
+        terms, mask = torch.where(w > 0, terms * w, 0.0), mask * w
     sq = terms.sum()
-    count = _all_reduce(mask.sum(), world).clamp_min(1)
+    count = _all_reduce(mask.sum(), world)
+    count = torch.where(count > 0, count, 1.0)  # a batch with nothing scored: loss 0
     loss = sq / count
     opt.zero_grad(set_to_none=True)
     loss.backward()

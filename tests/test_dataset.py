@@ -370,6 +370,9 @@ def test_a_generator_started_during_another_ones_claim_joins_it(tmp_path, monkey
     assert others and others[0].shards_done == [0, 1, 2]
     assert first.finalized and first.shards_skipped == [0, 1, 2]  # it joined the run and redid nothing
     assert _tree_bytes(tmp_path / "ds") == _tree_bytes(tmp_path / "ref")
+    assert not list((tmp_path / "ds").glob(".meta-claim-*"))  # no claim's staging folder is left
+    (tmp_path / "plain").mkdir()  # meta/ has the mode any folder gets (not a private temporary folder's)
+    assert (tmp_path / "ds" / "meta").stat().st_mode == (tmp_path / "plain").stat().st_mode
 
 
 def test_rerun_with_a_different_config_is_refused(tmp_path):

@@ -377,9 +377,18 @@ def test_observation_only_weight_scales_the_action_free_windows_in_the_loss(tmp_
     _, _, meta = load_checkpoint(r.checkpoint)
     assert meta["train_config"]["observation_only_weight"] == 0.25
     plain = train(base.replace(steps=6), [data], tmp_path / "plain", progress=False)
-    assert Path(r.checkpoint).read_bytes() != Path(plain.checkpoint).read_bytes()
+    weighted, unweighted = load_file(r.checkpoint), load_file(plain.checkpoint)
+    assert any(not torch.equal(weighted[k], unweighted[k]) for k in weighted)  # the weight reached the training
     assert "observation_only_weight" not in json.loads((Path(plain.checkpoint).parent / "config.json").read_text())[
         "train"]
+    # staged with a fine-tuning share: the weight reaches that training too
+    staged = base.replace(steps=6, staged=True, finetune_observation_share=0.25)
+    runs = [load_file(train(staged.replace(observation_only_weight=w), [data], tmp_path / f"staged{w}",
+                            progress=False).checkpoint) for w in (1.0, 0.5)]
+    assert any(not torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
     for bad in (-0.1, 1.5):
         with pytest.raises(ConfigError, match="observation_only_weight"):
             base.replace(observation_only_weight=bad)
+    for bad in ({"action_free_actions": "inverse_dynamics"}, {"model": base.model.replace(loss="action_only")}):
+        with pytest.raises(ConfigError, match="observation_only_weight"):
+            base.replace(observation_only_weight=0.5, **bad)

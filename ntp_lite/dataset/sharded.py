@@ -5,8 +5,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import shutil
-import tempfile
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -162,15 +163,18 @@ def _claim_root(root: Path, spec: dict) -> None:
     building the same dataset) never see a ``meta`` without its run file, and the later one joins the run."""
     run_path = root / RUN_FILE
     if not run_path.exists() and not (root / "meta").exists() and not (root / "data").exists():
-        root.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=".meta-claim-", dir=root))
-        atomic_write_text(staging / Path(RUN_FILE).name, json_bytes(spec))
+        # a name of this claim's own (not tempfile's: its folders are private, and meta/ must keep the umask's mode)
+        staging = root / f".meta-claim-{os.getpid()}-{uuid.uuid4().hex}"
+        staging.mkdir(parents=True)
         try:
+            atomic_write_text(staging / Path(RUN_FILE).name, json_bytes(spec))
             staging.rename(root / Path(RUN_FILE).parent)
-        except OSError:  # another generator claimed it first: check its run below
-            shutil.rmtree(staging, ignore_errors=True)
-        else:
             return
+        except OSError:  # another generator claimed it first (its run is checked below); any other failure raises
+            if not (root / "meta").exists():
+                raise
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)  # gone after a rename; left by a failed or interrupted claim
     if run_path.exists():
         old = read_json(run_path)
         for key in ("config_hash", "seed", "n_episodes", "shard_size", "keep_falls", "writer_version"):
