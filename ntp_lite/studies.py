@@ -119,6 +119,12 @@ def _rows() -> dict[str, list[Row]]:
                         # windows")
                         r(BASELINE, name="complete + observation-only, labelled windows matched", sources=DATA_SOURCES,
                           steps_scale=6750 / 4000, scenarios=("protocol", "command")),
+                        # that row with the observation-only windows weighing 0 in the loss (a departure): they stay in
+                        # the batches and the normaliser; what it changes is their state loss (research log, "The
+                        # observation-only windows out of the loss")
+                        r(BASELINE, name="complete + observation-only, their windows out of the loss",
+                          sources=DATA_SOURCES, train=_kit(observation_only_weight=0.0), steps_scale=6750 / 4000,
+                          scenarios=("protocol", "command")),
                         r(PAPER, name="the paper's recipe (complete + observation-only)", sources=DATA_SOURCES,
                           scenarios=("protocol", "command"))],
         "seeds": [r(BASELINE, name=f"baseline, seed {s}", seed=s) for s in (0, 1, 2)],
