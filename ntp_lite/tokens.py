@@ -149,10 +149,10 @@ class EpisodeWindows:
     indexing (no Python loop over windows)."""
 
     def __init__(self, episodes: Sequence, cfg: ModelConfig, normalizer: Normalizer,
-                 action_targets: Sequence[bool] | None = None, weights: Sequence[float] | None = None):
+                 action_targets: Sequence[bool] | None = None, observation_only_weight: float = 1.0):
         """``action_targets`` (per episode; None: all True): False keeps an episode's actions as previous-action
-        inputs but out of the loss (inferred actions shown, never imitated). ``weights`` (per episode; None: all
-        1): each window's weight in the training loss, that of the episode it ends in."""
+        inputs but out of the loss (inferred actions shown, never imitated). ``observation_only_weight``: the
+        training-loss weight of the windows of episodes with no action target (1 for the others)."""
         m, n = cfg.obs_dim, cfg.action_dim
         if normalizer.obs_dim != m or normalizer.action_dim != n:
             raise ModelError(f"statistics: dims ({normalizer.obs_dim}, {normalizer.action_dim}) do not match the "
@@ -178,11 +178,12 @@ class EpisodeWindows:
         task_of = {t: i for i, t in enumerate(TASKS)}
         per_episode = [np.full(T, task_of.get(str(e.task), -1)) for T, e in zip(lengths, episodes, strict=True)]
         self.task = np.concatenate(per_episode) if lengths else np.zeros(0, np.int64)
-        if weights is not None and len(weights) != len(episodes):
-            raise ModelError(f"weights: {len(weights)} for {len(episodes)} episodes")
-        per_step = np.repeat(np.asarray(weights if weights is not None else [1.0] * len(lengths), np.float32), lengths)
-        self.weight = per_step if lengths else np.zeros(0, np.float32)
         self.episode_lengths = lengths
+        # per step: the weight of its episode's windows in the loss (an episode with an action target weighs 1)
+        ends = np.cumsum(lengths, dtype=np.int64)
+        weights = [1.0 if self.target[b - T:b].any() else observation_only_weight
+                   for T, b in zip(lengths, ends, strict=True)]
+        self.weight = np.repeat(np.asarray(weights, np.float32), lengths)
         # a window may end at any step with a next observation: local index <= T - 2
         last = np.concatenate([np.arange(T) == T - 1 for T in lengths]) if lengths else np.zeros(0, bool)
         self.ends = np.flatnonzero(~last)

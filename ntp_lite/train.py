@@ -136,15 +136,14 @@ class TrainConfig(Presets):
         if share and not 0 < round(share * self.batch_size) < self.batch_size:
             raise ConfigError(f"TrainConfig.finetune_observation_share: {share!r} of a batch of {self.batch_size} is "
                               f"{round(share * self.batch_size)} windows; expected at least one and fewer than all")
-        if share and (self.model.loss != "state_action" or self.action_free_actions == "inverse_dynamics"):
-            raise ConfigError(f"TrainConfig.finetune_observation_share: {share!r} needs observation-only windows "
-                              f"that train the state prediction (model.loss 'state_action', action_free_actions not "
-                              f"'inverse_dynamics'), got {self.model.loss!r} and {self.action_free_actions!r}")
-        weight = self.observation_only_weight
-        if weight != 1 and (self.model.loss != "state_action" or self.action_free_actions == "inverse_dynamics"):
-            raise ConfigError(f"TrainConfig.observation_only_weight: {weight!r} weighs observation-only windows that "
-                              f"train the state prediction (model.loss 'state_action', action_free_actions not "
-                              f"'inverse_dynamics'), got {self.model.loss!r} and {self.action_free_actions!r}")
+        # both act on observation-only windows that train the state prediction; elsewhere they would do nothing
+        if self.model.loss != "state_action" or self.action_free_actions == "inverse_dynamics":
+            for name, value, off in (("finetune_observation_share", share, 0.0),
+                                     ("observation_only_weight", self.observation_only_weight, 1.0)):
+                if value != off:
+                    raise ConfigError(f"TrainConfig.{name}: {value!r} needs observation-only windows that train the "
+                                      f"state prediction (model.loss 'state_action', action_free_actions not "
+                                      f"'inverse_dynamics'), got {self.model.loss!r} and {self.action_free_actions!r}")
 
     @classmethod
     def tiny(cls) -> TrainConfig:
@@ -398,9 +397,8 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     # the action statistics and the fine-tuning stage are the action targets' (inputs-only labels are neither)
     normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
                                            for e, t in zip(train_eps, targets, strict=True)])
+    win = EpisodeWindows(train_eps, mcfg, normalizer, targets, cfg.observation_only_weight)
     is_complete = [t and bool(np.any(e.has_action)) for e, t in zip(train_eps, targets, strict=True)]
-    weight = [1.0 if c else cfg.observation_only_weight for c in is_complete]
-    win = EpisodeWindows(train_eps, mcfg, normalizer, targets, weight)
     complete_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
     # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'
     finetune_eps = complete_eps + ([e for e, c in zip(train_eps, is_complete, strict=True) if not c]
@@ -418,9 +416,9 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
                          f"(need at least 2 frames)")
     finetune = win
     if cfg.staged:
-        n_obs_only = len(finetune_eps) - len(complete_eps)
-        finetune = EpisodeWindows(finetune_eps, mcfg, normalizer, [True] * len(complete_eps) + [False] * n_obs_only,
-                                  [1.0] * len(complete_eps) + [cfg.observation_only_weight] * n_obs_only)
+        finetune = EpisodeWindows(finetune_eps, mcfg, normalizer,
+                                  [True] * len(complete_eps) + [False] * (len(finetune_eps) - len(complete_eps)),
+                                  cfg.observation_only_weight)
     data = RunData(windows=win, finetune=finetune, finetune_complete=sum(max(len(e.obs) - 1, 0) for e in complete_eps),
                    val=val_win, val_idx=val_idx, normalizer=normalizer, train_episodes=len(train_eps),
                    val_episodes=len(val_eps), val_source=val_source, summary=data_summary(datasets))

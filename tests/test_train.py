@@ -359,7 +359,7 @@ def test_observation_only_weight_scales_the_action_free_windows_in_the_loss(tmp_
 
     for w in (0.0, 0.25):
         cfg = base.replace(observation_only_weight=w)
-        windows = EpisodeWindows(complete + other, cfg.model, norm, weights=[1.0] * len(complete) + [w] * len(other))
+        windows = EpisodeWindows(complete + other, cfg.model, norm, observation_only_weight=w)
         idx = np.arange(0, len(windows), 5)
         b = windows.batch(idx)
         obs_only = ~b.loss_mask[..., cfg.model.obs_dim:].any(dim=(1, 2))
