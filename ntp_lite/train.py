@@ -113,6 +113,11 @@ class TrainConfig(Presets):
     # paper's plain mean; below 1 (opt-in, a DEPARTURE) the action-free data shapes the model less than the
     # teacher's episodes. Episodes whose actions are loss targets (inferred ones included) are complete
     observation_only_weight: float = param(1.0, ge=0, le=1, added=True)
+    # the episodes the normalisation statistics come from: "all" training episodes (the paper: one set of statistics
+    # for the whole mix; the actions' over the frames that are loss targets) or "complete" (opt-in, a DIAGNOSTIC):
+    # the complete episodes' alone, so that a run with observation_only_weight 0 takes nothing from the
+    # observation-only episodes but the share of each batch they fill
+    statistics_from: str = param("all", choices=("all", "complete"), added=True)
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
     ckpt_interval: int = param(250, ge=1, integer=True)  # also the spacing of the kept weights
@@ -395,10 +400,11 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     # decides nothing in the other modes)
     targets = action_targets(train_eps) if cfg.action_free_actions == INPUTS_ONLY else [True] * len(train_eps)
     # the action statistics and the fine-tuning stage are the action targets' (inputs-only labels are neither)
-    normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
-                                           for e, t in zip(train_eps, targets, strict=True)])
-    win = EpisodeWindows(train_eps, mcfg, normalizer, targets, cfg.observation_only_weight)
     is_complete = [t and bool(np.any(e.has_action)) for e, t in zip(train_eps, targets, strict=True)]
+    normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
+                                           for e, t, c in zip(train_eps, targets, is_complete, strict=True)
+                                           if c or cfg.statistics_from == "all"])
+    win = EpisodeWindows(train_eps, mcfg, normalizer, targets, cfg.observation_only_weight)
     complete_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
     # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'
     finetune_eps = complete_eps + ([e for e, c in zip(train_eps, is_complete, strict=True) if not c]

@@ -343,6 +343,25 @@ def test_train_step_minimises_the_masked_loss_with_decay_on_matrices_only(data):
     assert masked_mse(model(*b.inputs())[0], b.targets, b.loss_mask).item() < before
 
 
+def test_statistics_from_complete_takes_the_normaliser_from_the_complete_episodes_alone(tmp_path, data):
+    from ntp_lite.train import split_episodes
+
+    cfg = TrainConfig.tiny().replace(steps=2, statistics_from="complete")
+    train_eps = split_episodes([open_dataset(data)], cfg)[0]
+    complete = [e for e in train_eps if e.has_action.any()]
+    assert 0 < len(complete) < len(train_eps)  # the fixture mixes both kinds
+    got = load_checkpoint(train(cfg, [data], tmp_path / "c", progress=False).checkpoint)[1]
+    want = Normalizer.from_episodes(complete)
+    assert np.array_equal(got.obs_mean, want.obs_mean) and np.array_equal(got.obs_std, want.obs_std)
+    assert np.array_equal(got.act_mean, want.act_mean)
+    every = load_checkpoint(train(cfg.replace(statistics_from="all"), [data], tmp_path / "a",
+                                  progress=False).checkpoint)[1]
+    assert not np.array_equal(every.obs_mean, got.obs_mean)  # the observation-only episodes moved them
+    assert np.array_equal(every.act_mean, got.act_mean)  # the actions' are the complete episodes' either way
+    with pytest.raises(ConfigError, match="statistics_from"):
+        cfg.replace(statistics_from="teacher")
+
+
 def test_observation_only_weight_scales_the_action_free_windows_in_the_loss(tmp_path, data):
     from ntp_lite.train import make_optimizer, train_step
 
