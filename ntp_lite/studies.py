@@ -165,7 +165,7 @@ PAPER_FINDINGS = (
 #: data seed, never trained on: each run holds out other episodes for its own ``val_prediction_error``, by seed)
 HELDOUT_SEED = 1_000_000
 HELDOUT_EPISODES = {"tiny": 2, "default": 60, "paper": 60}
-HELDOUT_WINDOWS = 2048  # windows of them each model is scored on (``train.heldout_error``)
+HELDOUT_WINDOWS = 2048  # windows of them each model is scored on (``analysis.heldout_error``)
 TINY_WIDTHS = {"small": 16, "medium": 32, "large": 64}  # the tiny preset's stand-ins for the paper's sizes
 TINY_TEACHER_EPISODES = 4  # the tiny preset's teacher episodes at data scale 1 (its rollouts have 2)
 
@@ -309,7 +309,7 @@ def run_row(row: Row, preset: str, seed: int, out: Path, jobs: int = 1) -> dict:
     t0 = time.perf_counter()
     res = pipeline.run(steps(row, preset), out, seed=seed, jobs=jobs)
     tr, evals, chosen = res["train"], {sc: res[sc] for sc in row.scenarios}, res.get("select")
-    from ntp_lite.train import heldout_error
+    from ntp_lite.analysis import heldout_error
 
     # the weights the row tracks with (the selected ones in the loop), as its tracking error is theirs
     heldout = heldout_error((chosen or tr)["checkpoint"], res["heldout"]["dataset"],

@@ -225,7 +225,9 @@ def open_data(datasets) -> list:
     return [d if isinstance(d, TrajectoryDataset) else open_dataset(d) for d in datasets]
 
 
-def _check_dims(datasets, mcfg: ModelConfig) -> None:
+def check_dims(datasets, mcfg: ModelConfig) -> None:
+    """Raise :class:`TrainError`, naming the dataset, episode and field, where ``datasets`` do not have the model's
+    observation and action sizes."""
     for ds in datasets:
         for i, e in enumerate(ds.episodes):
             for name, arr, want in (("observation.state", e.obs, mcfg.obs_dim), ("action", e.action,
@@ -377,7 +379,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     workdir = Path(workdir)
     datasets = open_data(datasets)
     mcfg = cfg.model
-    _check_dims(datasets, mcfg)
+    check_dims(datasets, mcfg)
     run_hash = config_hash(cfg, data_id(datasets))
     metrics_path = workdir / "metrics.json"
     if stop_after is None and metrics_path.is_file():  # a finished run is reused, resumed or not
@@ -602,70 +604,6 @@ def _train_loop(cfg: TrainConfig, workdir: Path, data: RunData, proc: Process, r
     return result
 
 
-@torch.no_grad()
-def mask_token_summary(model: NTPTransformer, windows: EpisodeWindows, n: int = 512, seed: int = 0) -> dict:
-    """What the mask token learned (notebook 05), on up to ``n`` windows of complete episodes.
-
-    ``mask_norm`` / ``action_norm``: size of [M] and of a typical real action after the input BatchNorm;
-    ``cosine_to_mean_action``: direction of [M] against the mean normalised action; ``action_error_real`` and
-    ``action_error_masked``: action MSE when the previous actions are given vs all replaced by [M]."""
-    model.eval()
-    rows = np.flatnonzero(windows.target[windows.ends])
-    idx = np.random.default_rng(seed).choice(rows, size=min(n, len(rows)), replace=False) if len(rows) else rows
-    b = windows.batch(np.sort(idx))
-    acts = model.bn_act(b.prev_action, b.prev_has)[b.prev_has]
-    mean = acts.mean(0)
-    tok = model.mask_token
-    errs = {}
-    for name, has in (("real", b.prev_has), ("masked", torch.zeros_like(b.prev_has))):
-        pred, _ = model(b.obs, b.prev_action, has, b.valid)
-        e = prediction_errors(pred, b, model.cfg)
-        errs[f"action_error_{name}"] = float(e["action_sq"] / e["action_n"].clamp_min(1))
-    return {"mask_norm": float(tok.norm()), "action_norm": float(acts.norm(dim=-1).mean()),
-            "cosine_to_mean_action": float(torch.nn.functional.cosine_similarity(tok, mean, dim=0)),
-            "windows": int(len(idx)), **errs}
-
-
-def load_model(path: str | Path, device="cpu") -> tuple[NTPTransformer, Normalizer]:
-    """Weights and statistics from ``model.safetensors`` (see :func:`ntp_lite.policy.load_checkpoint`)."""
-    from ntp_lite.policy import load_checkpoint
-
-    model, normalizer, _ = load_checkpoint(path, device)
-    return model, normalizer
-
-
-@torch.no_grad()
-def heldout_error(checkpoint: str | Path, datasets, max_windows: int = 2048) -> dict[str, float | None]:
-    """The paper's prediction error (state MSE + action MSE) of ``checkpoint`` on ``datasets`` (teacher episodes it
-    never trained on), the same windows and the same units whatever model asks: up to ``max_windows`` windows drawn
-    by a fixed rule (rng seed 0); each model normalises its inputs with its own statistics, and its errors are
-    rescaled to the held-out episodes' own statistics, so models trained on other data are scored alike. A run's
-    ``val_prediction_error`` is on the episodes its training seed held out, in its own units; comparing models
-    needs one set (``studies``' correlation)."""
-    model, normalizer = load_model(checkpoint)
-    data = open_data(datasets)
-    _check_dims(data, model.cfg)
-    episodes = [e for ds in data for e in ds.episodes]
-    windows = EpisodeWindows(episodes, model.cfg, normalizer)
-    fixed = Normalizer.from_episodes(episodes)
-    scale = torch.as_tensor(np.concatenate([normalizer.obs_std / fixed.obs_std, normalizer.act_std / fixed.act_std])
-                            ** 2, dtype=torch.float32)
-    idx = np.arange(len(windows))
-    if len(idx) > max_windows:
-        idx = np.sort(np.random.default_rng(0).choice(idx, max_windows, replace=False))
-    err = validation_error(model, windows, idx, torch.device("cpu"), scale=scale)
-    return {k.replace("val_", "heldout_"): v for k, v in err.items()}
-
-
-def check_data_fits(checkpoint: str | Path, datasets) -> None:
-    """Raise :class:`TrainError` if ``datasets`` do not have the checkpoint's observation/action sizes."""
-    model, _ = load_model(checkpoint)
-    try:
-        _check_dims(open_data(datasets), model.cfg)
-    except TrainError as e:
-        raise TrainError(f"{e} (checkpoint {checkpoint})") from None
-
-
 # --- CLI ------------------------------------------------------------------------------------------------------
 def add_cli_arguments(parser) -> None:
     parser.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folder(s)")
@@ -740,5 +678,4 @@ def run(cfg: TrainConfig, out: str | Path, *, seed: int | None = None, jobs: int
 
 
 __all__ = ["TrainConfig", "TrainResult", "TrainError", "ModelError", "run", "train", "train_step", "make_optimizer",
-           "validation_error", "learning_rate", "split_episodes", "with_seed", "load_model",
-           "check_data_fits", "mask_token_summary"]
+           "validation_error", "learning_rate", "split_episodes", "with_seed", "check_dims"]

@@ -215,7 +215,7 @@ def test_every_row_is_scored_on_the_same_heldout_episodes(tmp_path, monkeypatch)
     row trained on, whatever the training seed held out for its own validation; a row scored on another set, or on
     none, is left out of the correlation."""
     from ntp_lite import pipeline
-    from ntp_lite.train import heldout_error
+    from ntp_lite.analysis import heldout_error
 
     monkeypatch.setenv("NTP_LITE_TINY", "1")
     rows = studies.run("seeds", tmp_path, limit=2)["rows"]

@@ -16,6 +16,7 @@ import torch
 from safetensors.torch import load_file
 
 from ntp_lite import cli
+from ntp_lite.analysis import heldout_error
 from ntp_lite.checkpoint import CheckpointError, load_train_state, save_checkpoint
 from ntp_lite.config import ConfigError
 from ntp_lite.dataset import open_dataset, write_dataset
@@ -27,7 +28,6 @@ from ntp_lite.train import (
     RunData,
     TrainConfig,
     TrainError,
-    check_data_fits,
     learning_rate,
     run,
     split_episodes,
@@ -258,7 +258,7 @@ def test_mismatched_dimensions_and_unknown_variants_are_clear_errors(tmp_path, d
                                   "action": {"mean": [0.0] * 20, "std": [1.0] * 20}})
     ckpt = save_checkpoint(tmp_path / "ckpt48", model, torch.optim.AdamW(model.parameters()), norm, cfg, 0, "x")
     with pytest.raises(TrainError, match=r"observation.state.*expects 48.*ckpt48"):
-        check_data_fits(ckpt, [data])
+        heldout_error(ckpt, [data])
     with pytest.raises(ConfigError, match="token_layout: expected one of .*got 'interleaved'"):
         cli.main(["train", "--data", str(data), "--layout", "interleaved", "--out", str(tmp_path)])
     with pytest.raises(ConfigError, match="size"):
