@@ -66,7 +66,7 @@ def test_every_pipeline_stage_has_one_run_signature(tmp_path):
 import dataclasses  # noqa: E402
 
 from ntp_lite import cli  # noqa: E402
-from ntp_lite.config import check_of, override  # noqa: E402
+from ntp_lite.config import ConfigError, check_of, override  # noqa: E402
 
 #: stage -> (its module, the arguments it requires, the flags that are not config fields: inputs, workers, modes)
 STAGE_FLAGS = {
@@ -145,6 +145,8 @@ def test_evaluate_episodes_is_the_protocols_episodes_or_each_cells_repeats():
         a = evaluate.config_from_args(parser.parse_args([*base, "--episodes", "9"]))
         b = evaluate.config_from_args(parser.parse_args([*base, "--set", f"{path}=9"]))
         assert a == b and getattr(a, path) == 9
+        with pytest.raises(ConfigError, match=f"--episodes EvalConfig.{path}: expected an int >= 1, got 0"):
+            evaluate.config_from_args(parser.parse_args([*base, "--episodes", "0"]))  # the config's own bound
 
 
 def test_set_reaches_any_field_and_names_a_wrong_one(tmp_path, capsys):

@@ -99,6 +99,22 @@ def test_every_subcommand_has_help(stage, capsys):
     assert "--preset" in text and "--seed" in text and "--out" in text
 
 
+MAX_FUNCTION_LINES = 80  # a function longer than a screen is split into named steps
+
+
+def test_no_function_of_the_package_is_longer_than_a_screen():
+    import ast
+
+    long = []
+    for path in sorted(Path(ntp_lite.__file__).parent.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long.append(f"{path.name}:{node.lineno} {node.name} ({lines} lines)")
+    assert not long, long
+
+
 def test_notebook_01_exists():
     assert (REPO / "notebooks" / "01_robot.ipynb") in NOTEBOOKS
 

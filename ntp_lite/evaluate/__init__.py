@@ -205,8 +205,6 @@ def run(cfg: EvalConfig, out: str | Path, *, seed: int = 0, jobs: int = 1, polic
 def config_from_args(args) -> EvalConfig:
     """The preset's EvalConfig, ``--episodes`` (protocol episodes, or episodes per cell of another scenario), then
     every ``--set``."""
-    if args.episodes is not None and args.episodes < 1:
-        raise ConfigError(f"--episodes: {args.episodes!r}; expected >= 1")
     flags = {"episodes": "episodes" if args.scenario == "protocol" else "repeats"}
     return cli_config(for_preset(EvalConfig, args.preset), args, flags)
 
