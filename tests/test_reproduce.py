@@ -40,3 +40,17 @@ def test_tiny_reproduce_runs_every_stage(tmp_path, monkeypatch):
     assert all(Path(f).is_file() and Path(f).stat().st_size > 1000 for f in report["figures"])
     for f in figures:  # the report shows each
         assert f"figures/{f}" in md, f
+
+
+def test_the_main_jobs_plan_is_the_recipe_the_shipped_weights_were_made_by():
+    """``make reproduce`` remakes the shipped student: its training config is the one the shipped checkpoint
+    records and its teacher data the generator config the checkpoint's data came from. A change to a preset, a
+    default or the recipe fails here until the weights are remade (``python -m ntp_lite ship``) or the change is
+    made opt-in (an added field at its default changes no hash)."""
+    from ntp_lite.config import config_hash, to_dict
+    from ntp_lite.policy import PRETRAINED_WEIGHTS
+
+    _, _, meta = load_checkpoint(PRETRAINED_WEIGHTS)
+    steps = {s.key: s for s in reproduce.plan("default")}
+    assert to_dict(steps["train"].cfg) == meta["train_config"]
+    assert [config_hash(steps["teacher_rollouts"].cfg)] == [d["generator_config_hash"] for d in meta["data"]]
