@@ -39,6 +39,8 @@ JOINT_NAMES: tuple[str, ...] = (
     *(f"right_{j}" for j in ARM_JOINTS),
 )
 ACTION_DIM = len(JOINT_NAMES)
+#: The leg joints' slots of an action (both legs, left first); the arms' follow
+LEG_SLOTS = slice(0, 2 * len(LEG_ACTUATED))
 
 #: Slices of the observation, by name (module docstring for units and frames).
 OBS_FIELDS: dict[str, slice] = {

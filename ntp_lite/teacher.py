@@ -33,7 +33,7 @@ import numpy as np
 
 from ntp_lite.config import ConfigError, Presets, param
 from ntp_lite.geometry import rz, yaw_of
-from ntp_lite.layout import ACTION_DIM, FPS
+from ntp_lite.layout import ACTION_DIM, FPS, LEG_SLOTS
 from ntp_lite.robot import ACTUATED_JOINTS, LEG_ACTUATED, SERVO_GAINS, TARSUS_C0, Indices
 from ntp_lite.sim import feet_on_floor
 
@@ -209,7 +209,7 @@ class Teacher:
 
         tau = self._feedforward_torque(data, s, sigma, Rh, cop)
         targets = self.q_nom.copy()
-        targets[0:12] = q_leg
+        targets[LEG_SLOTS] = q_leg
         targets = self._arm_swing(data, targets)
         targets = targets + tau / self.kp
         targets = np.minimum(np.maximum(targets, self.lo), self.hi)
