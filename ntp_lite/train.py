@@ -118,6 +118,11 @@ class TrainConfig(Presets):
     # the complete episodes' alone, so that a run with observation_only_weight 0 takes nothing from the
     # observation-only episodes but the share of each batch they fill
     statistics_from: str = param("all", choices=("all", "complete"), added=True)
+    # what the observation-only episodes are used for: "train" (the paper: their windows are drawn into the batches,
+    # their state prediction in the loss at observation_only_weight) or "statistics" (opt-in, a DEPARTURE): none of
+    # their windows is drawn, the batches are the complete episodes' alone, and they add only their observations to
+    # the normalisation statistics
+    observation_only_use: str = param("train", choices=("train", "statistics"), added=True)
     log_interval: int = param(50, ge=1, integer=True)
     eval_interval: int = param(500, ge=1, integer=True)
     ckpt_interval: int = param(250, ge=1, integer=True)  # also the spacing of the kept weights
@@ -149,6 +154,14 @@ class TrainConfig(Presets):
                     raise ConfigError(f"TrainConfig.{name}: {value!r} needs observation-only windows that train the "
                                       f"state prediction (model.loss 'state_action', action_free_actions not "
                                       f"'inverse_dynamics'), got {self.model.loss!r} and {self.action_free_actions!r}")
+        if self.observation_only_use == "statistics":  # every other setting here acts on their windows
+            for name, value, off in (("statistics_from", self.statistics_from, "all"),
+                                     ("observation_only_weight", self.observation_only_weight, 1.0),
+                                     ("finetune_observation_share", share, 0.0), ("staged", self.staged, False),
+                                     ("action_free_actions", self.action_free_actions, "mask")):
+                if value != off:
+                    raise ConfigError(f"TrainConfig.observation_only_use: 'statistics' draws no observation-only "
+                                      f"window, so {name} must stay {off!r}, got {value!r}")
 
     @classmethod
     def tiny(cls) -> TrainConfig:
@@ -406,6 +419,9 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
                                            for e, t, c in zip(train_eps, targets, is_complete, strict=True)
                                            if c or cfg.statistics_from == "all"])
+    if cfg.observation_only_use == "statistics":  # in the normaliser only: none of their windows is drawn
+        train_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
+        targets = is_complete = [True] * len(train_eps)
     win = EpisodeWindows(train_eps, mcfg, normalizer, targets, cfg.observation_only_weight)
     complete_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
     # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'

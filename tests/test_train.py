@@ -362,6 +362,27 @@ def test_statistics_from_complete_takes_the_normaliser_from_the_complete_episode
         cfg.replace(statistics_from="teacher")
 
 
+def test_observation_only_use_statistics_puts_them_in_the_normaliser_and_no_window_in_a_batch(tmp_path, data):
+    from ntp_lite.train import split_episodes
+
+    cfg = TrainConfig.tiny().replace(steps=2, observation_only_use="statistics")
+    train_eps = split_episodes([open_dataset(data)], cfg)[0]
+    complete = [e for e in train_eps if e.has_action.any()]
+    r = train(cfg, [data], tmp_path / "s", progress=False)
+    assert r.train_episodes == len(complete) < len(train_eps)  # the batches are drawn from the complete ones
+    got = load_checkpoint(r.checkpoint)[1]
+    want = Normalizer.from_episodes(train_eps)  # every training episode's observations
+    assert np.array_equal(got.obs_mean, want.obs_mean) and np.array_equal(got.obs_std, want.obs_std)
+    plain = train(cfg.replace(observation_only_use="train"), [data], tmp_path / "p", progress=False)
+    assert plain.train_episodes == len(train_eps)
+    a, b = load_file(r.checkpoint), load_file(plain.checkpoint)
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    for bad in ({"statistics_from": "complete"}, {"observation_only_weight": 0.0}, {"staged": True},
+                {"action_free_actions": "inverse_dynamics"}):
+        with pytest.raises(ConfigError, match=f"observation_only_use: 'statistics' .*{next(iter(bad))}"):
+            cfg.replace(**bad)
+
+
 def test_observation_only_weight_scales_the_action_free_windows_in_the_loss(tmp_path, data):
     from ntp_lite.train import make_optimizer, train_step
 
