@@ -125,6 +125,11 @@ def _rows() -> dict[str, list[Row]]:
                         r(BASELINE, name="complete + observation-only, their windows out of the loss",
                           sources=DATA_SOURCES, train=_kit(observation_only_weight=0.0), steps_scale=6750 / 4000,
                           scenarios=("protocol", "command")),
+                        # the observation-only episodes in the normaliser alone (a departure): the batches are the
+                        # complete episodes', as in "complete only", at its 4,000 steps; what it changes is the
+                        # statistics (research log, "What w = 0 takes from the action-free data")
+                        r(BASELINE, name="complete + observation-only, their statistics only", sources=DATA_SOURCES,
+                          train=_kit(observation_only_use="statistics"), scenarios=("protocol", "command")),
                         r(PAPER, name="the paper's recipe (complete + observation-only)", sources=DATA_SOURCES,
                           scenarios=("protocol", "command"))],
         "seeds": [r(BASELINE, name=f"baseline, seed {s}", seed=s) for s in (0, 1, 2)],

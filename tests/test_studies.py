@@ -81,13 +81,16 @@ def test_study_cli(tmp_path, capsys):
                                         "complete + observation-only, staged",
                                         "complete + observation-only, labelled windows matched",
                                         "complete + observation-only, their windows out of the loss",
+                                        "complete + observation-only, their statistics only",
                                         "the paper's recipe (complete + observation-only)"]
-    assert [r["loop"] for r in rows] == [True, True, True, True, True, False]  # the paper's alone
-    assert rows[0]["selected_step"] is not None and rows[5]["selected_step"] is None
+    assert [r["loop"] for r in rows] == [True, True, True, True, True, True, False]  # the paper's alone
+    assert rows[0]["selected_step"] is not None and rows[6]["selected_step"] is None
     saved = json.loads((tmp_path / "studies" / "action_free.json").read_text())["rows"]  # every field run_row gives
     assert saved[3]["steps_scale"] == 6750 / 4000 and "steps_scale" not in saved[1]
     assert saved[4]["train"]["observation_only_weight"] == 0 and "observation_only_weight" not in saved[3]["train"]
     assert rows[4]["val_prediction_error"] != rows[3]["val_prediction_error"]  # the weight trains another model
+    assert saved[5]["train"]["observation_only_use"] == "statistics" and "steps_scale" not in saved[5]
+    assert rows[5]["val_prediction_error"] != rows[0]["val_prediction_error"]  # their statistics: another model
     assert rows[2]["val_prediction_error"] != rows[1]["val_prediction_error"]  # the staged row is its own model
     assert studies.rows("action_free")[2].train["staged"] and not studies.rows("action_free")[1].train.get("staged")
     assert all(np.isfinite(r["protocol_tracking_error_mean"]) for r in rows)
