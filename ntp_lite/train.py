@@ -381,6 +381,54 @@ def _run_files(workdir: Path, cfg: TrainConfig) -> dict:
             "kept": tuple(str(kept_checkpoint(workdir, s)) for s in cfg.kept_steps())}
 
 
+def _run_data(cfg: TrainConfig, datasets) -> RunData:
+    """The windows a run trains and validates on, and its normaliser, from its datasets' episodes."""
+    train_eps, val_eps, val_source = split_episodes(datasets, cfg)
+    if not any(bool(np.any(e.has_action)) for e in train_eps):
+        raise TrainError(f"{[str(d.root) for d in datasets]}: field 'has_action': no training episode has "
+                         f"actions; the model needs at least one complete (teacher) episode")
+    if cfg.action_free_actions != "mask":
+        inverse = InverseDynamics.fit([e for e in train_eps if teacher_driven(e)])
+        train_eps = [inverse.label(e, cfg.action_free_actions == "inverse_dynamics") for e in train_eps]
+    if cfg.mirror_augment:
+        train_eps = train_eps + [mirror_episode(e) for e in train_eps]
+    # whether each episode's actions are loss targets: only inputs-only labels are not (a dataset's stored meta
+    # decides nothing in the other modes)
+    targets = action_targets(train_eps) if cfg.action_free_actions == INPUTS_ONLY else [True] * len(train_eps)
+    # the action statistics and the fine-tuning stage are the action targets' (inputs-only labels are neither)
+    is_complete = [t and bool(np.any(e.has_action)) for e, t in zip(train_eps, targets, strict=True)]
+    normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
+                                           for e, t, c in zip(train_eps, targets, is_complete, strict=True)
+                                           if c or cfg.statistics_from == "all"])
+    if cfg.observation_only_use == "statistics":  # in the normaliser only: none of their windows is drawn
+        train_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
+        targets = is_complete = [True] * len(train_eps)
+    win = EpisodeWindows(train_eps, cfg.model, normalizer, targets, cfg.observation_only_weight)
+    complete_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
+    # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'
+    finetune_eps = complete_eps + ([e for e, c in zip(train_eps, is_complete, strict=True) if not c]
+                                   if cfg.finetune_observation_share else [])
+    if cfg.finetune_observation_share and not any(len(e.obs) > 1 for e in finetune_eps[len(complete_eps):]):
+        raise TrainError(f"{[str(d.root) for d in datasets]}: TrainConfig.finetune_observation_share is "
+                         f"{cfg.finetune_observation_share!r} but no training episode is observation-only "
+                         f"(with a window)")
+    val_win = EpisodeWindows(val_eps, cfg.model, normalizer)
+    val_idx = np.arange(len(val_win))
+    if len(val_idx) > cfg.val_max_windows:
+        val_idx = np.sort(np.random.default_rng([cfg.seed, 11]).choice(val_idx, cfg.val_max_windows, False))
+    if len(win) == 0:
+        raise TrainError(f"{[str(d.root) for d in datasets]}: episodes are too short to make a window "
+                         f"(need at least 2 frames)")
+    finetune = win
+    if cfg.staged:
+        finetune = EpisodeWindows(finetune_eps, cfg.model, normalizer,
+                                  [True] * len(complete_eps) + [False] * (len(finetune_eps) - len(complete_eps)),
+                                  cfg.observation_only_weight)
+    return RunData(windows=win, finetune=finetune, finetune_complete=sum(max(len(e.obs) - 1, 0) for e in complete_eps),
+                   val=val_win, val_idx=val_idx, normalizer=normalizer, train_episodes=len(train_eps),
+                   val_episodes=len(val_eps), val_source=val_source, summary=data_summary(datasets))
+
+
 def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = False, stop_after: int | None = None,
           progress: bool | None = None) -> TrainResult:
     """Train on ``datasets`` (TrajectoryDataset objects or dataset folders), writing into ``workdir``.
@@ -402,50 +450,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
             # the files are where the run was found, whatever path the run itself recorded (a moved or copied run)
             return TrainResult(**{**done, **_run_files(workdir, cfg), "reused": True})
 
-    train_eps, val_eps, val_source = split_episodes(datasets, cfg)
-    if not any(bool(np.any(e.has_action)) for e in train_eps):
-        raise TrainError(f"{[str(d.root) for d in datasets]}: field 'has_action': no training episode has "
-                         f"actions; the model needs at least one complete (teacher) episode")
-    if cfg.action_free_actions != "mask":
-        inverse = InverseDynamics.fit([e for e in train_eps if teacher_driven(e)])
-        train_eps = [inverse.label(e, cfg.action_free_actions == "inverse_dynamics") for e in train_eps]
-    if cfg.mirror_augment:
-        train_eps = train_eps + [mirror_episode(e) for e in train_eps]
-    # whether each episode's actions are loss targets: only inputs-only labels are not (a dataset's stored meta
-    # decides nothing in the other modes)
-    targets = action_targets(train_eps) if cfg.action_free_actions == INPUTS_ONLY else [True] * len(train_eps)
-    # the action statistics and the fine-tuning stage are the action targets' (inputs-only labels are neither)
-    is_complete = [t and bool(np.any(e.has_action)) for e, t in zip(train_eps, targets, strict=True)]
-    normalizer = Normalizer.from_episodes([e if t else e._replace(has_action=np.zeros_like(e.has_action))
-                                           for e, t, c in zip(train_eps, targets, is_complete, strict=True)
-                                           if c or cfg.statistics_from == "all"])
-    if cfg.observation_only_use == "statistics":  # in the normaliser only: none of their windows is drawn
-        train_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
-        targets = is_complete = [True] * len(train_eps)
-    win = EpisodeWindows(train_eps, mcfg, normalizer, targets, cfg.observation_only_weight)
-    complete_eps = [e for e, c in zip(train_eps, is_complete, strict=True) if c]
-    # the fine-tuning stage's windows: the complete episodes' first, then (``finetune_observation_share``) the others'
-    finetune_eps = complete_eps + ([e for e, c in zip(train_eps, is_complete, strict=True) if not c]
-                                   if cfg.finetune_observation_share else [])
-    if cfg.finetune_observation_share and not any(len(e.obs) > 1 for e in finetune_eps[len(complete_eps):]):
-        raise TrainError(f"{[str(d.root) for d in datasets]}: TrainConfig.finetune_observation_share is "
-                         f"{cfg.finetune_observation_share!r} but no training episode is observation-only "
-                         f"(with a window)")
-    val_win = EpisodeWindows(val_eps, mcfg, normalizer)
-    val_idx = np.arange(len(val_win))
-    if len(val_idx) > cfg.val_max_windows:
-        val_idx = np.sort(np.random.default_rng([cfg.seed, 11]).choice(val_idx, cfg.val_max_windows, False))
-    if len(win) == 0:
-        raise TrainError(f"{[str(d.root) for d in datasets]}: episodes are too short to make a window "
-                         f"(need at least 2 frames)")
-    finetune = win
-    if cfg.staged:
-        finetune = EpisodeWindows(finetune_eps, mcfg, normalizer,
-                                  [True] * len(complete_eps) + [False] * (len(finetune_eps) - len(complete_eps)),
-                                  cfg.observation_only_weight)
-    data = RunData(windows=win, finetune=finetune, finetune_complete=sum(max(len(e.obs) - 1, 0) for e in complete_eps),
-                   val=val_win, val_idx=val_idx, normalizer=normalizer, train_episodes=len(train_eps),
-                   val_episodes=len(val_eps), val_source=val_source, summary=data_summary(datasets))
+    data = _run_data(cfg, datasets)
 
     device = _resolve_device(cfg)
     rank, world = _dist_setup(device.type)
