@@ -439,8 +439,7 @@ def train(cfg: TrainConfig, datasets, workdir: str | Path, *, resume: bool = Fal
     """
     workdir = Path(workdir)
     datasets = open_data(datasets)
-    mcfg = cfg.model
-    check_dims(datasets, mcfg)
+    check_dims(datasets, cfg.model)
     run_hash = config_hash(cfg, data_id(datasets))
     metrics_path = workdir / "metrics.json"
     if stop_after is None and metrics_path.is_file():  # a finished run is reused, resumed or not
